@@ -102,6 +102,10 @@ class PlannerIn(Strict):
     backend: str = "scip"
     time_limit_s: Positive = 10.0
     mip_gap: Annotated[float, Field(ge=0, lt=1)] = 1e-4
+    # per-solve work budget of the structured P3 ("bnb"), in node QPs; past it the incumbent is flown.
+    # Deterministic (a time limit is not: lock-step replays need the same plans under any load) and the
+    # same in the companion and the in-process experiment. 0: no budget (exact, to time_limit_s).
+    qp_limit: Annotated[int, Field(ge=0, le=10_000_000)] = 200
 
 
 class EstimationIn(Strict):
@@ -163,7 +167,7 @@ class MissionIn(Strict):
         p, w = self.planner, self.planner.weights
         return PlannerSettings(self.agent_model(), p.horizon, self.agent_vehicle.v_max_m_s, self.agent_vehicle.u_max_n,
                                self.radar.range_m, Weights(w.w1, w.w2, w.w3), p.agent_goal, p.interference_polytope,
-                               p.backend, p.mip_gap, self.obstacle_cuboids())
+                               p.backend, p.mip_gap, self.obstacle_cuboids(), p.qp_limit)
 
     def safety_limits(self) -> SafetyLimits:
         s = self.safety

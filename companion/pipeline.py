@@ -28,14 +28,12 @@ log = logging.getLogger(__name__)
 #: smallest eigenvalue kept in a local covariance before fusion (m², (m/s)²): with few
 #: effective particles the EAP covariance is near-singular and eq. fusion1 inverts it
 COV_FLOOR = 1e-4
-#: the target's P1 as the agents predict it. "bnb" (exact structured P1, ~1 ms instead of SCIP's 25–500 ms) is
-#: ready but not the default. Lock-step SITL with it (and the bridge's target on "bnb") tracked far worse: Fig. 4
-#: 0.48 detections/step against 1.3-2.6, 5.7 m error. Likely cause: steps then take far less wall time, while the
-#: setpoint stream runs at 20 Hz of wall time, so the emulated vehicle flies older setpoints for more simulated
-#: time. Drive the stream from the simulated step in lock-step first, then switch this on.
-P1_BACKEND = "scip"
-#: warm-start each P3 solve from the last plan shifted (exact; opt-in for the same reason as P1_BACKEND)
-WARM_START = False
+#: the target's P1 as the agents predict it: the exact structured P1 (`p1_structured`, ~1 ms; SCIP takes
+#: 25–500 ms for the same optimum, to 1.7e-7 on 24 seeded instances)
+P1_BACKEND = "bnb"
+#: warm-start each P3 solve from the last plan shifted: exact without a budget (it only prunes); under
+#: `qp_limit` it is the incumbent the budget improves on. The in-process experiment does the same.
+WARM_START = True
 
 
 @dataclass(frozen=True)
@@ -64,6 +62,7 @@ class PlannerSettings:
     backend: str = "scip"
     mip_gap: float = 1e-4
     obstacles: Sequence[Cuboid] = ()
+    qp_limit: int = 0  # P3 work budget in node QPs (0: none), `[planner] qp_limit`
 
 
 def regularise_cov(cov: Array) -> Array:
@@ -123,7 +122,8 @@ def plan(
     """Step 6: P3 for this agent given the peers' latest or predicted plans.
 
     `warm_start`: the last plan's controls shifted one step (`shifted_controls`), a first
-    incumbent for the exact branch-and-bound; it never changes the optimal value.
+    incumbent for the exact branch-and-bound; it never changes the optimal value. `ps.qp_limit`
+    is the per-solve work budget (node QPs) after which the incumbent is flown.
     """
     goal = target_prediction[-1] if ps.agent_goal == "target_prediction" or target_goal is None else target_goal
     problem = P3Problem(
@@ -132,7 +132,8 @@ def plan(
         target_prediction=np.asarray(target_prediction, float), peer_plans=dict(peer_plans),
         obstacles=ps.obstacles, interference_polytope=ps.interference_polytope,
     )
-    return solve_p3(problem, backend=ps.backend, time_limit=time_limit, mip_gap=ps.mip_gap, warm_start=warm_start)
+    return solve_p3(problem, backend=ps.backend, time_limit=time_limit, mip_gap=ps.mip_gap, warm_start=warm_start,
+                    qp_limit=ps.qp_limit or None)
 
 
 def shifted_controls(controls: Array | None, horizon: int) -> Array | None:

@@ -39,6 +39,20 @@ from companion.slots import constant_velocity_plan, predicted_plan, schedule
 
 log = logging.getLogger(__name__)
 
+#: niceness added to the solver worker: planning yields the CPU to the setpoint stream and the peer I/O
+SOLVER_NICE = 10
+
+
+def _solver_worker_init() -> None:
+    """Runs in the solver worker process. A solve may take the whole budget; on a busy computer the
+    stream's 20 Hz tick must still preempt it (the OS scheduler weighs nice 0 about 10x nice 10)."""
+    import os
+
+    try:
+        os.nice(SOLVER_NICE)
+    except OSError:  # not permitted here: plan at normal priority
+        pass
+
 
 class Companion:
     def __init__(self, cfg: AgentConfigIn, mission: MissionIn, notifier: Notifier | None = None) -> None:
@@ -126,7 +140,8 @@ class Companion:
                                                                history=True))
         for ck in (K.cmd(self.m, self.id), K.cmd(self.m, "all")):
             self._handles.append(s.declare_queryable(ck, lambda q: loop.call_soon_threadsafe(self._on_query, q)))
-        self._pool = concurrent.futures.ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"))
+        self._pool = concurrent.futures.ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"),
+                                                            initializer=_solver_worker_init)
         log_dir = Path(self.cfg.log_dir)
         log_dir.mkdir(parents=True, exist_ok=True)
         self._log_file = (log_dir / f"agent{self.id}.jsonl").open("a", encoding="utf-8")

@@ -164,7 +164,7 @@ class BridgeIn(_Strict):
     geofence_action: Literal["none", "hold", "rtl", "land"] = "hold"
     radar_rate_hz: Positive | None = None
     target_planner: Literal["p1", "none"] = "p1"
-    target_solver: str = "scip"  # or "bnb": exact structured P1 (companion.core.planning.p1_structured); "scip" = the MIQP
+    target_solver: str = "bnb"  # exact structured P1 (companion.core.planning.p1_structured); "scip": the same P1 as an MIQP
     target_mip_gap: Annotated[float, Field(gt=0, lt=1)] = 1e-9  # relative gap of the target's P1 solve
     vehicle: VehicleIn = VehicleIn()
     mavlink: MavlinkIn = MavlinkIn()

@@ -39,6 +39,7 @@ CASES: list[tuple[str, str, Any]] = [
     ("mission", "target.Q_diag", [0.0] * 6), ("mission", "target.failsafe_jammed_steps", 0),
     ("mission", "radar.range_m", -20.0), ("mission", "radar.Sigma_diag", [0.5, 0.1]),
     ("mission", "planner.horizon", 1), ("mission", "planner.horizon", 50), ("mission", "planner.time_limit_s", 0.0),
+    ("mission", "planner.qp_limit", -1),
     ("mission", "planner.mip_gap", 1.0), ("mission", "planner.agent_goal", "moon"),
     ("mission", "planner.weights.w1", -1.0), ("mission", "planner.weights.w4", 1.0),
     ("mission", "estimation.particles", 5), ("mission", "estimation.target_model", "magic"),

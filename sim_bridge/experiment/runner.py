@@ -36,6 +36,7 @@ from companion.core.estimation.prediction import predict_trajectory
 from companion.core.metrics import consecutive_jammed, detections_sphere
 from companion.core.planning.p1 import P1Problem, solve_p1
 from companion.core.planning.p3 import P3Problem, solve_p3
+from companion.pipeline import shifted_controls
 from sim_bridge.experiment.scenario import ScenarioIn
 from sim_bridge.report.recording import Recording
 
@@ -148,6 +149,7 @@ def run_experiment(sc: ScenarioIn, progress: ProgressFn | None = None) -> Record
     target_control = np.zeros(3)
     applied = np.zeros((N, 3))
     plans: list[_Plan | None] = [None] * N
+    solved: list[Array | None] = [None] * N  # each agent's last solved controls: the next solve's warm start
     landing_goal: Array | None = None
     landed_step: int | None = None
     jam_history: list[bool] = []
@@ -217,7 +219,9 @@ def run_experiment(sc: ScenarioIn, progress: ProgressFn | None = None) -> Record
                 peer_plans=peers, obstacles=obstacles, interference_polytope=sc.planner.interference_polytope,
             )
             res = solve_p3(problem, backend=sc.planner.backend, time_limit=sc.planner.time_limit_s,
-                           mip_gap=sc.planner.mip_gap)
+                           mip_gap=sc.planner.mip_gap, qp_limit=sc.planner.qp_limit or None,
+                           warm_start=shifted_controls(solved[j], T))
+            solved[j] = res.controls if res.usable else None
             rec_solve[t, j] = res.solve_time_s
             if res.usable:
                 new_plans[j] = _Plan(np.asarray(res.positions), np.asarray(res.velocities), np.asarray(res.controls))

@@ -18,8 +18,9 @@ def _rel(a: float, b: float) -> float:
     return abs(a - b) / max(1.0, abs(b))
 
 
-def _round(seed: int, n: int, T: int, family: str, obstacles: int, w3: float):  # type: ignore[no-untyped-def]
-    sc = make_scenario(np.random.default_rng(seed), n, T, family, obstacles, Weights(w3=w3))
+def _round(seed: int, n: int, T: int, family: str, obstacles: int, w3: float,  # type: ignore[no-untyped-def]
+           p1_backend: str = "scip"):
+    sc = make_scenario(np.random.default_rng(seed), n, T, family, obstacles, Weights(w3=w3), p1_backend=p1_backend)
     return sequential_round(sc, lambda p: solve_p3(p, backend="bnb"))
 
 
@@ -51,7 +52,8 @@ def test_bnb_matches_scip(seed: int, n: int, T: int, family: str, obstacles: int
 @pytest.mark.slow
 @pytest.mark.parametrize("seed,obstacles,w3", [(32, 2, 0.001)])
 def test_bnb_matches_scip_long_horizon(seed: int, obstacles: int, w3: float) -> None:
-    for problem, result in _round(seed, 2, 10, "random", obstacles, w3):
+    # the target's T = 10 P1 with obstacles takes SCIP ~50 s; the exact structured P1 draws it in ms
+    for problem, result in _round(seed, 2, 10, "random", obstacles, w3, p1_backend="bnb"):
         ref = solve_p3(problem, backend="scip", time_limit=120)
         assert result.status == "optimal" and ref.status == "optimal"
         assert _rel(result.objective, ref.objective) < 1e-6
@@ -134,6 +136,32 @@ def test_open_node_limit_stops_like_a_deadline(monkeypatch: pytest.MonkeyPatch) 
     res = bnb.branch_and_bound(bnb.p3_disjunctive(problem), probe_after=None)
     assert res.U is not None and res.status in ("time_limit", "optimal")
     assert res.objective >= exact.objective - 1e-6 * max(1.0, abs(exact.objective))
+
+
+def test_qp_budget_is_deterministic_bounded_and_never_worse_than_its_hint() -> None:
+    rounds = _round(41, 7, 5, "clustered", 2, 0.001)
+    problem, exact = max(rounds, key=lambda pr: pr[1].extra["qps"])
+    assert exact.extra["qps"] > 60  # hard enough that the budgets below bind
+    hint = np.zeros((problem.horizon, 3))
+    dq = p3_disjunctive(problem)
+    from companion.core.planning.backends.bnb import _incumbent_from_hint
+
+    hinted = _incumbent_from_hint(dq, hint)
+    values = []
+    for limit in (1, 10, 40):
+        a = solve_p3(problem, backend="bnb", qp_limit=limit, warm_start=hint)
+        b = solve_p3(problem, backend="bnb", qp_limit=limit, warm_start=hint)
+        assert a.usable and a.status == "time_limit", a.message
+        assert "QP budget" in a.message or "nodes" in a.message
+        assert a.extra["qps"] <= limit + 1  # the greedy dive may add one when no incumbent exists yet
+        assert np.array_equal(a.controls, b.controls) and a.objective == b.objective  # same work, same plan
+        assert a.objective >= exact.objective - 1e-6 * max(1.0, abs(exact.objective))
+        if hinted is not None:
+            assert a.objective <= hinted[0] + 1e-9
+        values.append(a.objective)
+    assert values[0] >= values[1] >= values[2]  # more budget never loses the incumbent
+    big = solve_p3(problem, backend="bnb", qp_limit=10 * exact.extra["qps"])
+    assert big.status == "optimal" and _rel(big.objective, exact.objective) < 1e-9
 
 
 @pytest.mark.parametrize("seed,n,T,family,obstacles,w3", [VARIED[2], VARIED[3], VARIED[5]])

@@ -152,18 +152,18 @@ def count_events(problem: P3Problem, positions: Array) -> tuple[NDArray[np.int_]
 
 def solve_p3(
     problem: P3Problem, backend: str = DEFAULT_BACKEND, time_limit: float | None = None, mip_gap: float = 1e-9,
-    warm_start: NDArray[np.float64] | None = None,
+    warm_start: NDArray[np.float64] | None = None, qp_limit: int | None = None,
 ) -> PlanResult:
     """Build, solve and verify P3. A plan that fails verification comes back as status "error".
 
     A backend marked `structured` (the branch-and-bound "bnb") solves P3 from its
     structure rather than from the generic MIQP; it takes `warm_start` controls (T, 3)
-    as a first incumbent (other backends ignore it).
+    as a first incumbent and `qp_limit`, a deterministic budget of node QPs (other backends ignore both).
     """
     if getattr(get_backend(backend), "structured", False):
         from companion.core.planning.p3_structured import solve_p3_bnb
 
-        return solve_p3_bnb(problem, time_limit=time_limit, warm_start=warm_start)
+        return solve_p3_bnb(problem, time_limit=time_limit, warm_start=warm_start, qp_limit=qp_limit)
     t0 = time.perf_counter()
     try:
         miqp, layout = build_p3(problem)

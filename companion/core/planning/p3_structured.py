@@ -16,10 +16,12 @@ from companion.core.planning.result import PlanResult
 from companion.core.planning.structured import solve_structured
 
 
-def solve_p3_bnb(problem: P3Problem, time_limit: float | None = None, warm_start: np.ndarray | None = None) -> PlanResult:
-    """`warm_start`: controls (T, 3) to try as the first incumbent (the previous plan shifted one step)."""
+def solve_p3_bnb(problem: P3Problem, time_limit: float | None = None, warm_start: np.ndarray | None = None,
+                 qp_limit: int | None = None) -> PlanResult:
+    """`warm_start`: controls (T, 3) to try as the first incumbent (the previous plan shifted one step);
+    `qp_limit`: stop after that many node QPs with the incumbent (deterministic, unlike a time limit)."""
     return solve_structured(problem, np.asarray(problem.agent_state, float), p3_disjunctive, _claims, count_events,
-                            time_limit, hint=warm_start)
+                            time_limit, hint=warm_start, qp_limit=qp_limit)
 
 
 def _claims(problem: P3Problem, dq, res: BnbResult, positions: np.ndarray, controls: np.ndarray) -> list[str]:  # type: ignore[no-untyped-def]

@@ -25,10 +25,10 @@ Events = Callable[[Any, np.ndarray], tuple[np.ndarray, np.ndarray]]
 
 def solve_structured(problem: Any, s0: np.ndarray, build: Callable[[Any], DisjunctiveQP], claims: Claims,
                      events: Events, time_limit: float | None = None,
-                     hint: np.ndarray | None = None) -> PlanResult:
+                     hint: np.ndarray | None = None, qp_limit: int | None = None) -> PlanResult:
     """`problem` has model, horizon, v_max, u_max, obstacles, margin; `claims(problem, dq, res, positions,
     controls)` lists what the solution claims but the plan does not show; `events` counts detections and
-    interference at the plan's positions."""
+    interference at the plan's positions. `qp_limit`: a deterministic work budget (node QPs), see `branch_and_bound`."""
     t0 = time.perf_counter()
     m = problem.model
     _, _, v_lo, v_hi = reachable_position_box(s0, problem.horizon, m.dt, m.phi, m.gamma, problem.v_max, problem.u_max)
@@ -37,7 +37,7 @@ def solve_structured(problem: Any, s0: np.ndarray, build: Callable[[Any], Disjun
                           str(InfeasibleBounds("initial speed cannot be brought within v_max")))
     dq = build(problem)
     budget = None if time_limit is None else max(time_limit - (time.perf_counter() - t0), 1e-4)
-    res = branch_and_bound(dq, time_limit=budget, hint=hint)
+    res = branch_and_bound(dq, time_limit=budget, hint=hint, qp_limit=qp_limit)
     elapsed = time.perf_counter() - t0
     n_disj = len(dq.disjunctions)
     if res.U is None:

@@ -25,7 +25,9 @@ The node QP (3T variables, a few dozen rows) is solved by DAQP's dual
 active-set method; its Hessian (terminal cost only, rank 3) is PSD, which
 DAQP handles with proximal-point iterations, converging to the exact QP
 optimum. Anytime: the best incumbent and the best open bound are kept; on
-the time limit the incumbent is returned with its gap.
+the time limit, or on a budget of node QPs (`qp_limit`: the same result on any
+machine and under any load, which a lock-step simulation needs to replay), the
+incumbent is returned with its gap (status "time_limit").
 """
 from __future__ import annotations
 
@@ -205,7 +207,7 @@ class _Node:
 
 def _search(
     dq: DisjunctiveQP, time_limit: float | None, clock: Callable[[], float], abs_tol: float,
-    node_limit: int | None = None, incumbent: tuple[float, Array] | None = None,
+    node_limit: int | None = None, incumbent: tuple[float, Array] | None = None, qp_limit: int | None = None,
 ) -> BnbResult:
     """Exact best-first search; `abs_tol` (relative to max(1, |objective|)) is the proof tolerance.
 
@@ -280,6 +282,7 @@ def _search(
         return True
 
     timed_out = False
+    why = "time limit"
     cut = cutoff()
     while heap:
         if heap[0].bound >= cut:
@@ -288,8 +291,13 @@ def _search(
         if time_limit is not None and clock() - t0 > time_limit:
             timed_out = True
             break
+        if qp_limit is not None and qp.calls >= qp_limit:
+            timed_out = True
+            why = "QP budget"
+            break
         if len(heap) > MAX_OPEN_NODES:
             timed_out = True  # memory guard: stop as on a deadline, with the incumbent and its gap
+            why = "open-node limit"
             break
         if node_limit is not None and nodes >= node_limit:
             return BnbResult("node_limit", best_U, best_val, heap[0].bound, nodes, qp.calls, "node limit")
@@ -329,7 +337,6 @@ def _search(
                          "no incumbent" if heap else "every branch infeasible")
     choices = {i: _realised(d, best_U)[1] for i, d in enumerate(D)}
     if heap:
-        why = "open-node limit" if len(heap) > MAX_OPEN_NODES else "time limit"
         return BnbResult("time_limit", best_U, best_val, min(heap[0].bound, best_val), nodes, qp.calls,
                          f"{why} after {nodes} nodes", choices)
     return BnbResult("optimal", best_U, best_val, best_val, nodes, qp.calls, f"{nodes} nodes, {qp.calls} QPs",
@@ -340,13 +347,14 @@ PROBE_AFTER_NODES = 30
 MAX_OPEN_NODES = 200_000  # a queue this long (~100 MB) ends the search like a deadline
 
 
-def _probe(dq: DisjunctiveQP, incumbent: float, abs_tol: float) -> tuple[DisjunctiveQP, int]:
+def _probe(dq: DisjunctiveQP, incumbent: float, abs_tol: float, qp_limit: int | None = None) -> tuple[DisjunctiveQP, int]:
     """Drop every option that cannot lead below the incumbent (probing, exact).
 
     Any plan taking option o of disjunction i scores at least QP(o's rows) +
     Σ_j cheapest_j − cheapest_i + cost_o: the QP with only o's rows relaxes all
     the others. When that is no better than the incumbent, no improving plan
     takes o, so o goes; a disjunction keeps at least its cost-only options.
+    Past `qp_limit` QPs the remaining options are kept unprobed (still exact).
     """
     qp = _QP(dq)
     base0 = sum(d.cheapest for d in dq.disjunctions)
@@ -356,6 +364,9 @@ def _probe(dq: DisjunctiveQP, incumbent: float, abs_tol: float) -> tuple[Disjunc
         keep = []
         for k, o in enumerate(d.options):
             bound = base0 - d.cheapest + o.cost
+            if o.b.size and qp_limit is not None and qp.calls >= qp_limit:
+                keep.append(o)
+                continue
             if o.b.size:
                 sol = qp.solve(((i, k),))
                 bound = np.inf if sol is None else bound + sol[1]
@@ -393,6 +404,7 @@ def _price(dq: DisjunctiveQP, U: Array) -> tuple[float, dict[int, int]]:
 def branch_and_bound(
     dq: DisjunctiveQP, time_limit: float | None = None, clock: Callable[[], float] = time.perf_counter,
     abs_tol: float = 1e-9, probe_after: int | None = PROBE_AFTER_NODES, hint: Array | None = None,
+    qp_limit: int | None = None,
 ) -> BnbResult:
     """Best-first search; a search still open after `probe_after` nodes probes every option
     against its incumbent (`_probe`) and restarts on the reduced problem, keeping the incumbent.
@@ -401,17 +413,26 @@ def branch_and_bound(
     `hint` (controls U, e.g. the previous plan shifted one step) that meets every bound and
     obstacle is priced and starts the search as its incumbent: it only prunes, so the result is
     still optimal (to `abs_tol`), and among exactly tied optima the hint is kept.
+
+    `qp_limit` bounds the node QPs of the whole solve (search, probing and restart), a
+    deterministic budget; with `time_limit` too, whichever comes first ends it.
     """
     t0 = clock()
     start = _incumbent_from_hint(dq, hint)
-    first = _search(dq, time_limit, clock, abs_tol, node_limit=probe_after, incumbent=start)
+    first = _search(dq, time_limit, clock, abs_tol, node_limit=probe_after, incumbent=start, qp_limit=qp_limit)
     if first.status != "node_limit":
         return first
+
+    def left(used: int) -> int | None:
+        return None if qp_limit is None else max(qp_limit - used, 0)
+
     if first.U is None:  # no incumbent to probe against (obstacles unresolved): keep searching
-        return _search(dq, None if time_limit is None else max(time_limit - (clock() - t0), 0.0), clock, abs_tol)
-    reduced, probe_qps = _probe(dq, float(first.objective), abs_tol)
+        return _search(dq, None if time_limit is None else max(time_limit - (clock() - t0), 0.0), clock, abs_tol,
+                       qp_limit=left(first.qps))
+    reduced, probe_qps = _probe(dq, float(first.objective), abs_tol, qp_limit=left(first.qps))
     remaining = None if time_limit is None else max(time_limit - (clock() - t0), 0.0)
-    second = _search(reduced, remaining, clock, abs_tol, incumbent=(float(first.objective), first.U))
+    second = _search(reduced, remaining, clock, abs_tol, incumbent=(float(first.objective), first.U),
+                     qp_limit=left(first.qps + probe_qps))
     U = second.U if second.U is not None else first.U
     value, choices = _price(dq, U)
     bound = second.bound if second.status == "time_limit" else value
