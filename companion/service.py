@@ -344,7 +344,7 @@ class Companion:
         """ARCHITECTURE steps 1–7 for step `step` at mission time t."""
         assert self.link is not None and self._pool is not None
         w0 = time.monotonic()
-        timing: dict[str, float] = {}
+        timing: dict[str, float] = {"wall_start": time.time()}  # Unix time: lines up the team's logs
         state = self.link.state.state_enu
         if state is None:
             self._event("error", "no position from the autopilot yet", severity="warning", step=step)
@@ -355,7 +355,9 @@ class Companion:
         # 2. radar
         if self.sim_clock:  # the simulated radar reports per step; in real time only until the fuse window
             radar_wait = self.cfg.peer_wait_s if self.lockstep else max(0.0, w0 + self.cfg.fuse_window_s / 4 - time.monotonic())
+            t1 = time.monotonic()
             await self._wait_for(lambda: step in self.radar, radar_wait)
+            timing["radar_wait_s"] = time.monotonic() - t1
             r = self.radar.pop(step, None)
         else:  # a radar driver with its own clock: use its newest report if it is from this step
             latest = self._radar_latest
@@ -374,6 +376,7 @@ class Companion:
         self._put("estimate", schema.Estimate(**self._now_pair(), step=step, mean_enu=tuple(mean),
                                               covariance_enu=tuple(map(tuple, cov)), detected=y is not None,
                                               degenerate=res.degenerate))
+        timing["estimate_sent_s"] = time.monotonic() - w0
         if y is not None:
             self._event("detection", "target detected", step=step)
         # 4. fuse

@@ -164,6 +164,17 @@ def test_qp_budget_is_deterministic_bounded_and_never_worse_than_its_hint() -> N
     assert big.status == "optimal" and _rel(big.objective, exact.objective) < 1e-9
 
 
+def test_budgeted_plans_always_pass_verification() -> None:
+    """A search stopped by its budget flies a node's plan: its objective must be what that plan scores
+    (a fixed "pay" option the plan happens to clear costs nothing), else verification rejects it."""
+    sc = make_scenario(np.random.default_rng(11), 9, 5, "clustered", 0, Weights(w1=10.0, w2=7.0), p1_backend="bnb")
+    problems = [p for p, _ in sequential_round(sc, lambda p: solve_p3(p, backend="bnb", qp_limit=100))]
+    for limit in (5, 20, 60, 100):
+        for problem in problems:
+            res = solve_p3(problem, backend="bnb", qp_limit=limit)
+            assert res.usable, f"qp_limit {limit}: {res.status} {res.message}"
+
+
 @pytest.mark.parametrize("seed,n,T,family,obstacles,w3", [VARIED[2], VARIED[3], VARIED[5]])
 def test_warm_start_keeps_the_optimum(seed: int, n: int, T: int, family: str, obstacles: int, w3: float) -> None:
     from companion.pipeline import shifted_controls

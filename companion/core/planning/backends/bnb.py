@@ -242,8 +242,9 @@ def _search(
         if node.fixed:
             free[list(node.fixed)] = False
         excess = np.where(free, real - pricer.cheapest, 0.0)
-        fixed_cost = node.base - float(pricer.cheapest[free].sum())
-        value = node.qp_value + fixed_cost + float(real[free].sum())
+        # every disjunction at its cheapest option that holds at U, fixed ones too: a fixed "pay" whose
+        # peer U happens to clear costs nothing, so the value is exactly what the plan scores
+        value = node.qp_value + float(real.sum())
         if not np.any(excess > 0):
             return value, -1
         return value, int(np.argmax(np.where(excess > 0, excess - 1e-9 * pricer.priority, -np.inf)))
