@@ -105,6 +105,7 @@ class Companion:
         self._pubs: dict[str, Any] = {}
         self._handles: list[Any] = []
         self._pool: concurrent.futures.ProcessPoolExecutor | None = None
+        self._cpu_mark: float | None = None
         self.link: AutopilotLink | None = None
         self._log_file: Any = None
         self.last_step: int | None = None
@@ -460,6 +461,10 @@ class Companion:
         for k in [k for k in self.radar if k < step]:
             del self.radar[k]
         duration = time.monotonic() - w0
+        cpu = time.process_time()  # this process, every thread (Zenoh's, the MAVLink reader), since the last step
+        if self._cpu_mark is not None:
+            timing["process_cpu_s"] = cpu - self._cpu_mark
+        self._cpu_mark = cpu
         self.step_durations.append(duration)
         self.last_step = step
         gaps = np.asarray(self.setpoint_gaps[self._gap_mark:], float)

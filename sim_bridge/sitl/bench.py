@@ -2,8 +2,8 @@
 
 For N agents placed around the target (within 30 m, as the paper's Fig. 8),
 fly a short lock-step mission and read every companion's per-step timing log.
-The sequential round of a step is the longest step time over the agents (the
-last agent in the order finishes last). Setpoint gaps are wall time between
+The sequential round of a step runs from the first agent's step start to the
+last agent's step end (the last in the order finishes last). Setpoint gaps are wall time between
 consecutive setpoints while the solver works in its worker process.
 """
 from __future__ import annotations
@@ -49,6 +49,14 @@ def _scenario(n: int, steps: int, horizon: int, seed: int, backend: str, port_sh
     }
 
 
+def _round_s(recs: list[dict]) -> float:
+    """One step's sequential round: from the first agent's step start to the last agent's step end (all
+    companions run on this machine, so their Unix clocks agree); the clock's arrival skew counts too."""
+    if all("wall_start" in r for r in recs):
+        return max(r["wall_start"] + r["duration_s"] for r in recs) - min(r["wall_start"] for r in recs)
+    return max(r["duration_s"] for r in recs)
+
+
 def run_companion_bench(args: argparse.Namespace) -> int:
     base = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="trackjam-bench-"))
     rows = []
@@ -70,7 +78,7 @@ def run_companion_bench(args: argparse.Namespace) -> int:
                 if "setpoint_gap_p50_s" in rec:
                     gaps_max.append(rec["setpoint_gap_max_s"])
                     gaps_all.extend(1e-3 * np.asarray(rec.get("setpoint_gaps_ms", []), float))
-        rounds = np.array([max(r["duration_s"] for r in recs) for recs in per_step.values() if len(recs) == n])
+        rounds = np.array([_round_s(recs) for recs in per_step.values() if len(recs) == n])
         parts = {key: np.array([r[key] for recs in per_step.values() for r in recs])
                  for key in ("estimate_s", "fuse_wait_s", "predict_s", "plan_wait_s", "solve_s")}
         rows.append((n, len(rounds), rounds, parts, np.array(gaps_all), np.array(gaps_max)))

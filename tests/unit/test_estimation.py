@@ -50,6 +50,21 @@ def test_ci_matches_grid_oracle_and_never_worse(rng):
         assert tr_w <= min(np.trace(P1), np.trace(P2)) + 1e-9
 
 
+def test_ci_weight_never_worse_than_a_bounded_brent_search_on_the_direct_trace(rng):
+    from scipy.optimize import minimize_scalar
+
+    for k in range(200):
+        P1 = _spd(rng, scale=rng.uniform(0.01, 10))
+        P2 = P1 * rng.uniform(0.5, 2.0) + _spd(rng, scale=1e-3) if k % 3 == 0 else _spd(rng, scale=rng.uniform(0.01, 10))
+        I1, I2 = np.linalg.inv(P1), np.linalg.inv(P2)
+        ref = minimize_scalar(fusion._trace_of_fused, bounds=(0.0, 1.0), args=(I1, I2), method="bounded",
+                              options={"xatol": 1e-9})
+        best = min(float(ref.fun), fusion._trace_of_fused(0.0, I1, I2), fusion._trace_of_fused(1.0, I1, I2))
+        w = fusion.ci_weight(P1, P2)
+        assert 0.0 <= w <= 1.0
+        assert fusion._trace_of_fused(w, I1, I2) <= best * (1 + 1e-12)
+
+
 def test_ci_weight_precision_1e6(rng):
     P1, P2 = _spd(rng), _spd(rng)
     w = fusion.ci_weight(P1, P2)

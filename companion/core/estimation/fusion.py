@@ -5,7 +5,6 @@ from collections.abc import Iterable
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.optimize import minimize_scalar
 
 Array = NDArray[np.float64]
 
@@ -13,21 +12,63 @@ OMEGA_TOL = 1e-9
 
 
 def _trace_of_fused(omega: float, I1: Array, I2: Array) -> float:
+    """tr[(ω I1 + (1−ω) I2)⁻¹] by direct inversion: the reference the fast form is tested against."""
     return float(np.trace(np.linalg.inv(omega * I1 + (1.0 - omega) * I2)))
+
+
+def _trace_terms(I1: Array, I2: Array) -> tuple[Array, Array]:
+    """(c, μ) with tr[(ω I1 + (1−ω) I2)⁻¹] = Σ c_i / (1 + ω μ_i) for every ω.
+
+    With I2 = L Lᵀ and L⁻¹ (I1 − I2) L⁻ᵀ = Q diag(μ) Qᵀ, ω I1 + (1−ω) I2 = L Q (I + ω diag μ) Qᵀ Lᵀ, so
+    its inverse is W diag(1 / (1 + ω μ)) Wᵀ with W = L⁻ᵀ Q, and c_i is the squared norm of W's column i.
+    One Cholesky and one 6×6 eigendecomposition replace an inversion per trial ω.
+    """
+    Linv = np.linalg.inv(np.linalg.cholesky(I2))
+    M = Linv @ (I1 - I2) @ Linv.T
+    mu, Q = np.linalg.eigh(0.5 * (M + M.T))
+    W = Linv.T @ Q
+    return np.sum(W * W, axis=0), mu
 
 
 def ci_weight(P1: Array, P2: Array) -> float:
     """ω ∈ [0, 1] minimising tr[(ω P1⁻¹ + (1−ω) P2⁻¹)⁻¹] (eq. fusion2).
 
-    The trace is convex in ω, so a bounded Brent search converges; the end
-    points are checked too because the minimum is often at ω = 0 or 1.
+    The trace f(ω) = Σ c_i / (1 + ω μ_i) (`_trace_terms`) is convex on [0, 1] (f'' = 2 Σ c_i μ_i² /
+    (1 + ω μ_i)³ > 0 where the information matrix is positive definite), so the minimum is an end
+    point when f' does not change sign there, else the root of f', found by Newton's method kept inside a
+    shrinking bracket (to OMEGA_TOL). Every agent fuses the same estimates with the same arithmetic.
     """
     I1, I2 = np.linalg.inv(P1), np.linalg.inv(P2)
-    res = minimize_scalar(
-        _trace_of_fused, bounds=(0.0, 1.0), args=(I1, I2), method="bounded", options={"xatol": OMEGA_TOL}
-    )
-    candidates = [(float(res.fun), float(res.x)), (_trace_of_fused(0.0, I1, I2), 0.0), (_trace_of_fused(1.0, I1, I2), 1.0)]
-    return min(candidates)[1]
+    c, mu = _trace_terms(I1, I2)
+
+    def f(w: float) -> float:
+        return float(np.sum(c / (1.0 + w * mu)))
+
+    def df(w: float) -> tuple[float, float]:
+        d = 1.0 + w * mu
+        return float(-np.sum(c * mu / d**2)), float(2.0 * np.sum(c * mu**2 / d**3))
+
+    g0, g1 = df(0.0)[0], df(1.0)[0]
+    if g0 >= 0.0:
+        return 0.0 if f(0.0) <= f(1.0) else 1.0
+    if g1 <= 0.0:
+        return 1.0
+    lo, hi, w = 0.0, 1.0, 0.5
+    for _ in range(200):
+        g, h = df(w)
+        if g == 0.0:
+            break
+        if g > 0.0:
+            hi = w
+        else:
+            lo = w
+        step = w - g / h if h > 0.0 else 0.5 * (lo + hi)
+        if abs(step - w) < 1e-3 * OMEGA_TOL:  # Newton has converged (from one side: the bracket may stay wide)
+            break
+        w = step if lo < step < hi else 0.5 * (lo + hi)
+        if hi - lo < OMEGA_TOL:
+            break
+    return min((f(w), w), (f(0.0), 0.0), (f(1.0), 1.0))[1]
 
 
 def covariance_intersection(m1: Array, P1: Array, m2: Array, P2: Array) -> tuple[Array, Array, float]:
