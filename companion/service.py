@@ -106,6 +106,8 @@ class Companion:
         self._handles: list[Any] = []
         self._pool: concurrent.futures.ProcessPoolExecutor | None = None
         self._cpu_mark: float | None = None
+        self.received = 0  # Zenoh samples handed to _on_sample (per-step count in the log)
+        self._received_mark = 0
         self.link: AutopilotLink | None = None
         self._log_file: Any = None
         self.last_step: int | None = None
@@ -166,6 +168,7 @@ class Companion:
         log.warning("dropped message on %s: %s", key[:200], reason[:300])
 
     def _on_sample(self, key: str, data: bytes, is_put: bool) -> None:
+        self.received += 1
         try:
             msg = schema.decode_from(key, data)
         except schema.SchemaError as exc:
@@ -433,6 +436,7 @@ class Companion:
                                             peer_plans, slot.budget_s if not self.lockstep else self.mission.planner.time_limit_s,
                                             pipeline.shifted_controls(self.my_controls, T) if pipeline.WARM_START else None)
         timing["solve_s"] = time.monotonic() - t1
+        timing["solver_s"] = float(result.solve_time_s)  # inside the worker; solve_s adds the hand-over
         self.my_controls = result.controls if result.usable else None
         if result.usable:
             positions, velocities, status = result.positions, result.velocities, result.status
@@ -465,6 +469,8 @@ class Companion:
         if self._cpu_mark is not None:
             timing["process_cpu_s"] = cpu - self._cpu_mark
         self._cpu_mark = cpu
+        timing["received"] = self.received - self._received_mark
+        self._received_mark = self.received
         self.step_durations.append(duration)
         self.last_step = step
         gaps = np.asarray(self.setpoint_gaps[self._gap_mark:], float)

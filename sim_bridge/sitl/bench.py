@@ -25,13 +25,15 @@ def add_bench_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--horizon", type=int, default=5)
     p.add_argument("--seed", type=int, default=11)
     p.add_argument("--backend", default="bnb")
+    p.add_argument("--qp-limit", type=int, default=None,
+                   help="planner.qp_limit: the per-solve budget in node QPs (default: the mission's; 0 = exact)")
     p.add_argument("--out", default=None, help="keep the runs here (default: a temporary directory)")
     p.add_argument("--zenoh-port-base", type=int, default=21000, help="run k uses base + 300 k")
     p.add_argument("--mavlink-port-base", type=int, default=31000, help="run k uses base + 300 k")
 
 
 def _scenario(n: int, steps: int, horizon: int, seed: int, backend: str, port_shift: int,
-              zenoh_base: int = 21000, mavlink_base: int = 31000) -> dict:
+              zenoh_base: int = 21000, mavlink_base: int = 31000, qp_limit: int | None = None) -> dict:
     rng = np.random.default_rng(seed + n)
     target = np.array([100.0, 100.0, 30.0])
     agents = []
@@ -43,7 +45,8 @@ def _scenario(n: int, steps: int, horizon: int, seed: int, backend: str, port_sh
         "schema_version": 1, "mission": f"bench{n}", "seed": seed, "duration_steps": steps, "dt_s": 1.0,
         "agents": agents,
         "target": {"mu0": [100.0, 100.0, 30.0, 3.0, 3.0, 0.0], "goal_m": [260.0, 260.0, 30.0]},
-        "planner": {"horizon": horizon, "backend": backend, "weights": {"w1": 10.0, "w2": 7.0, "w3": 1.0}},
+        "planner": {"horizon": horizon, "backend": backend, "weights": {"w1": 10.0, "w2": 7.0, "w3": 1.0},
+                    **({} if qp_limit is None else {"qp_limit": qp_limit})},
         "sitl": {"warmup_s": 6.0, "zenoh_port_base": zenoh_base + port_shift, "mavlink_port_base": mavlink_base + port_shift,
                  "gcs_port": 0},
     }
@@ -65,7 +68,7 @@ def run_companion_bench(args: argparse.Namespace) -> int:
         run.mkdir(parents=True, exist_ok=True)
         sc = run / "bench.toml"
         sc.write_text(dump_toml(_scenario(n, args.steps, args.horizon, args.seed, args.backend, 300 * k,
-                                          args.zenoh_port_base, args.mavlink_port_base)))
+                                          args.zenoh_port_base, args.mavlink_port_base, args.qp_limit)))
         run_sitl(sc, run, progress_stream=None, timeout_s=900)
         per_step: dict[int, list[dict]] = {}
         gaps_max, gaps_all = [], []
@@ -82,7 +85,9 @@ def run_companion_bench(args: argparse.Namespace) -> int:
         parts = {key: np.array([r[key] for recs in per_step.values() for r in recs])
                  for key in ("estimate_s", "fuse_wait_s", "predict_s", "plan_wait_s", "solve_s")}
         rows.append((n, len(rounds), rounds, parts, np.array(gaps_all), np.array(gaps_max)))
-    print(f"companion bench: lock-step SITL, T = {args.horizon}, backend {args.backend}, {args.steps} steps (ms)")
+    qp = "mission default" if args.qp_limit is None else args.qp_limit
+    print(f"companion bench: lock-step SITL, T = {args.horizon}, backend {args.backend}, qp_limit {qp}, "
+          f"{args.steps} steps (ms)")
     print(f"{'agents':>6} {'steps':>5} {'round p50':>9} {'round p99':>9} {'solve p50':>9} {'solve p99':>9} "
           f"{'predict p50':>11} {'fuse wait':>9} {'plan wait':>9} {'gap p50':>7} {'gap p99':>7} {'gap max':>7}")
     for n, m, rounds, parts, gall, gmax in rows:

@@ -94,6 +94,10 @@ class Progress:
         with self.lock:
             if isinstance(msg, schema.SimClock):
                 self.step, self.sim_time, self.final = msg.step, msg.sim_time_s, msg.final
+                done = msg.step - 1  # every estimate of the last step is in: fuse once per step, not per estimate
+                if done in self.estimates and done in self.truth:
+                    fused = pipeline.fuse(self.estimates[done])
+                    self.tracking_error = float(np.linalg.norm(fused[0][0:3] - self.truth[done][0:3]))
             elif isinstance(msg, schema.SimTruthEvents):
                 self.detections, self.interference = len(msg.jamming), len(msg.interference)
             elif isinstance(msg, schema.SimTruth):
@@ -102,11 +106,10 @@ class Progress:
             elif isinstance(msg, schema.Estimate) and msg.sender_agent_id is not None:
                 self.estimates.setdefault(msg.step, {})[msg.sender_agent_id] = (np.asarray(msg.mean_enu),
                                                                                 np.asarray(msg.covariance_enu))
-                if msg.step in self.truth:
-                    fused = pipeline.fuse(self.estimates[msg.step])
-                    self.tracking_error = float(np.linalg.norm(fused[0][0:3] - self.truth[msg.step][0:3]))
                 for k in [k for k in self.estimates if k < msg.step - 2]:
                     del self.estimates[k]
+                for k in [k for k in self.truth if k < msg.step - 2]:
+                    del self.truth[k]
 
 
 def _die_with_parent() -> None:
@@ -189,7 +192,10 @@ def run_sitl(scenario: str | Path, out_dir: str | Path, *, realtime: bool = Fals
                 time.sleep(0.3)  # let it bind its Zenoh endpoint before the others connect
         session = open_session([], [plan.bridge_endpoint], tls_dir=plan.sitl.tls_dir or None, tls_name="console",
                                mission=plan.scenario.mission)
-        sub = session.declare_subscriber(f"trackjam/{plan.scenario.mission}/**", progress.on_sample)
+        # only what the progress line needs: every extra key is one more copy of it for each publisher to send
+        m = plan.scenario.mission
+        subs = [session.declare_subscriber(k, progress.on_sample)
+                for k in (schema.keys.sim_clock(m), schema.keys.sim_truth_all(m), schema.keys.agent_all(m, "estimate"))]
         last_print, last_step = 0.0, -2
         tty = progress_stream is not None and progress_stream.isatty()
         while True:
@@ -219,7 +225,8 @@ def run_sitl(scenario: str | Path, out_dir: str | Path, *, realtime: bool = Fals
                         f"real time  detections {progress.detections}  interference {progress.interference}  "
                         f"tracking error {err}{'  target landed' if progress.target_landed else ''}   " + ("" if tty else "\n"))
                     progress_stream.flush()
-        sub.undeclare()
+        for sub in subs:
+            sub.undeclare()
     finally:
         if progress_stream is not None:
             progress_stream.write("\n")
