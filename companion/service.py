@@ -15,10 +15,8 @@ setpoint stream (pyscipopt holds the GIL while it solves).
 from __future__ import annotations
 
 import asyncio
-import concurrent.futures
 import json
 import logging
-import multiprocessing
 import time
 from collections import Counter
 from pathlib import Path
@@ -36,22 +34,13 @@ from companion.safety import Mode, SafetyInputs, SafetySupervisor
 from companion.sdnotify import Notifier
 from companion.signing import load_signing_key
 from companion.slots import constant_velocity_plan, predicted_plan, schedule
+from companion.solver_worker import SolverWorker, WorkerError
 
 log = logging.getLogger(__name__)
 
 #: niceness added to the solver worker: planning yields the CPU to the setpoint stream and the peer I/O
+#: (the OS scheduler weighs nice 0 about 10x nice 10), so a solve may take its whole budget on a busy computer
 SOLVER_NICE = 10
-
-
-def _solver_worker_init() -> None:
-    """Runs in the solver worker process. A solve may take the whole budget; on a busy computer the
-    stream's 20 Hz tick must still preempt it (the OS scheduler weighs nice 0 about 10x nice 10)."""
-    import os
-
-    try:
-        os.nice(SOLVER_NICE)
-    except OSError:  # not permitted here: plan at normal priority
-        pass
 
 
 class Companion:
@@ -104,7 +93,7 @@ class Companion:
         self._session: Any = None
         self._pubs: dict[str, Any] = {}
         self._handles: list[Any] = []
-        self._pool: concurrent.futures.ProcessPoolExecutor | None = None
+        self._worker: SolverWorker | None = None
         self._cpu_mark: float | None = None
         self.received = 0  # Zenoh samples handed to _on_sample (per-step count in the log)
         self._received_mark = 0
@@ -143,8 +132,7 @@ class Companion:
                                                                history=True))
         for ck in (K.cmd(self.m, self.id), K.cmd(self.m, "all")):
             self._handles.append(s.declare_queryable(ck, lambda q: loop.call_soon_threadsafe(self._on_query, q)))
-        self._pool = concurrent.futures.ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"),
-                                                            initializer=_solver_worker_init)
+        self._worker = SolverWorker(nice=SOLVER_NICE)
         log_dir = Path(self.cfg.log_dir)
         log_dir.mkdir(parents=True, exist_ok=True)
         self._log_file = (log_dir / f"agent{self.id}.jsonl").open("a", encoding="utf-8")
@@ -156,8 +144,8 @@ class Companion:
         self._session = None
         if self.link is not None:
             self.link.close()
-        if self._pool is not None:
-            self._pool.shutdown(wait=False, cancel_futures=True)
+        if self._worker is not None:
+            self._worker.close()
         if self._log_file is not None:
             self._log_file.close()
 
@@ -346,7 +334,7 @@ class Companion:
 
     async def run_step(self, step: int, t: float) -> None:
         """ARCHITECTURE steps 1–7 for step `step` at mission time t."""
-        assert self.link is not None and self._pool is not None
+        assert self.link is not None and self._worker is not None
         w0 = time.monotonic()
         timing: dict[str, float] = {"wall_start": time.time()}  # Unix time: lines up the team's logs
         state = self.link.state.state_enu
@@ -400,11 +388,10 @@ class Companion:
         self.fused_time = t
         timing["fuse_wait_s"] = time.monotonic() - t1
         # 5. predict (P1 at the fused estimate, in the worker)
-        loop = asyncio.get_running_loop()
         T = self.ps.horizon
         t1 = time.monotonic()
-        controls, model_used = await loop.run_in_executor(self._pool, pipeline.target_controls, self.tm,
-                                                          self.fused[0], T, self.cfg.per_solve_budget_s)
+        controls, model_used = await self._worker.call(pipeline.target_controls, self.tm, self.fused[0], T,
+                                                       self.cfg.per_solve_budget_s)
         self.predicted_control = controls[0]
         means, _ = pipeline.predict_target(self.tm, *self.fused, controls, model_used)
         timing["predict_s"] = time.monotonic() - t1
@@ -432,9 +419,9 @@ class Companion:
                 pos, vel = predicted_plan(pos, vel, self.mission.dt_s)
             peer_plans[i] = pos
         t1 = time.monotonic()
-        result = await loop.run_in_executor(self._pool, pipeline.plan, self.ps, state, means[:, 0:3], self.tm.goal,
-                                            peer_plans, slot.budget_s if not self.lockstep else self.mission.planner.time_limit_s,
-                                            pipeline.shifted_controls(self.my_controls, T) if pipeline.WARM_START else None)
+        result = await self._worker.call(pipeline.plan, self.ps, state, means[:, 0:3], self.tm.goal, peer_plans,
+                                         slot.budget_s if not self.lockstep else self.mission.planner.time_limit_s,
+                                         pipeline.shifted_controls(self.my_controls, T) if pipeline.WARM_START else None)
         timing["solve_s"] = time.monotonic() - t1
         timing["solver_s"] = float(result.solve_time_s)  # inside the worker; solve_s adds the hand-over
         self.my_controls = result.controls if result.usable else None
@@ -513,7 +500,7 @@ class Companion:
                 step = int(round(t / dt))
             try:
                 await self.run_step(step, t)
-            except (ValueError, np.linalg.LinAlgError, concurrent.futures.process.BrokenProcessPool) as exc:
+            except (ValueError, np.linalg.LinAlgError, WorkerError) as exc:
                 self.solver_failed = True
                 log.exception("step %d failed", step)
                 self._event("error", f"step {step} failed: {exc}", severity="error", step=step)
@@ -615,10 +602,18 @@ class Companion:
             self.engage = None
 
     async def heartbeat_loop(self) -> None:
+        """Our 1 Hz heartbeat, plus one as soon as the autopilot is first heard: on a listening UDP link
+        the earlier ones had nowhere to go, and the autopilot should not wait a second to see us."""
         assert self.link is not None
+        heard = False
+        next_t = time.monotonic()
         while not self._stop.is_set():
-            self.link.heartbeat()
-            await asyncio.sleep(1.0)
+            now_heard = self.link.state.heartbeat_time is not None
+            if time.monotonic() >= next_t or (now_heard and not heard):
+                self.link.heartbeat()
+                next_t = time.monotonic() + 1.0
+            heard = now_heard
+            await asyncio.sleep(0.05)
 
     async def status_loop(self) -> None:
         assert self.link is not None
@@ -645,9 +640,9 @@ class Companion:
         self._open(loop)
         try:
             # the first P1 in a fresh worker pays for imports and model building (about 1 s): not in step 1
-            assert self._pool is not None
-            await loop.run_in_executor(self._pool, pipeline.target_controls, self.tm, np.zeros(6),
-                                       self.ps.horizon, self.cfg.per_solve_budget_s)
+            assert self._worker is not None
+            await self._worker.call(pipeline.target_controls, self.tm, np.zeros(6), self.ps.horizon,
+                                    self.cfg.per_solve_budget_s)
             # ready (and systemd's watchdog clock running) once links are open and the worker is warm
             self.notifier.ready(f"agent {self.id}: mission {self.m}, autopilot {self.cfg.autopilot_url}")
             async with asyncio.TaskGroup() as tg:
