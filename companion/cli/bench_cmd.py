@@ -36,6 +36,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     from sim_bridge.sitl.resources import add_arguments as add_resource_arguments
 
     add_resource_arguments(resources)
+    budget = sub.add_parser("budget", help="P3 under a per-solve QP budget against the exact optimum: time and regret")
+    from companion.bench.budget import add_arguments as add_budget_arguments
+
+    add_budget_arguments(budget)
     planner.add_argument("--only", default=None, help="comma-separated texts: run only configurations whose name contains one of them")
 
 
@@ -44,6 +48,10 @@ def run(args: argparse.Namespace) -> int:
         from companion.bench.planner import run_planner_bench
 
         return run_planner_bench(args)
+    if args.bench == "budget":
+        from companion.bench.budget import run_budget_bench
+
+        return run_budget_bench(args)
     if args.bench == "table1":
         from sim_bridge.experiment.table1 import run_table1
 

@@ -92,7 +92,9 @@ def test_companion_engages_and_tracks_through_a_pty(tmp_path: Path) -> None:
     # the vehicle got the companion's setpoints over the pty
     m = re.search(r"agent 1 pty link: (\d+) bytes in, (\d+) out, (\d+) frames, (\d+) setpoints", text)
     assert m, text[-2000:]
-    assert int(m.group(4)) >= 20, text[-1500:]  # 20 Hz of wall time; lock-step runs faster than real time
+    # one per planned step at least (the companion sends the new plan's setpoint before step_done) plus the
+    # 20 Hz stream of wall time; lock-step runs far faster than real time (14 steps in under 1 s here)
+    assert int(m.group(4)) >= 10, text[-1500:]
     # lock-step steps completed by the companion, with plans
     log = (tmp_path / "logs" / "agent1.jsonl").read_text().splitlines()
     import json

@@ -24,7 +24,9 @@ from tests.integration.team import ROOT, scenario_text
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(500)]
 ZENOH_BASE, MAV_BASE = 20400, 27500
-N, VICTIM, KILL_AT, RESTART_AFTER, STEPS = 5, 2, 6, 4, 16
+# the run must outlast the restarted companion's start-up (2-4 s of wall time) by a few steps; lock-step
+# steps of 5 agents take 50-150 ms here
+N, VICTIM, KILL_AT, RESTART_AFTER, STEPS = 5, 2, 6, 4, 90
 
 
 def test_kill_minus_9_one_of_five_and_restart(tmp_path: Path) -> None:

@@ -29,7 +29,7 @@ def test_fuzz_zenoh_and_mavlink_against_running_bridge_and_companion(tmp_path):
     import zenoh
 
     rng = np.random.default_rng(2026)
-    text = scenario_text("fuzz", 1, ZENOH_BASE, MAV_BASE)
+    text = scenario_text("fuzz", 1, ZENOH_BASE, MAV_BASE, steps=10_000)  # lock-step would outrun the test
     with running_team(tmp_path, text, relay=True) as team:
         team.wait(lambda: team.step() >= 4 and 1 in team.status, 120, "the team to run 4 steps")
         s = team.session  # type: ignore[attr-defined]
@@ -37,8 +37,12 @@ def test_fuzz_zenoh_and_mavlink_against_running_bridge_and_companion(tmp_path):
         base_m = team.status[1].mavlink_rejected
         step0 = team.step()
         cases = fz.zenoh_cases(team.mission, rng, step0)
-        first, replays = fz.replay_cases(team.mission, step0 + 2)
-        for c in cases + first + replays:
+        for c in cases:
+            s.put(c.key, c.payload, congestion_control=zenoh.CongestionControl.BLOCK)
+        # a valid estimate and plan a few steps ahead of the clock now (lock-step runs fast: ones for step0 + 2
+        # could already be stale when they arrive), then their replays
+        first, replays = fz.replay_cases(team.mission, team.step() + 4)
+        for c in first + replays:
             s.put(c.key, c.payload, congestion_control=zenoh.CongestionControl.BLOCK)
         want_companion = sum(c.receiver == "companion" for c in cases + replays)
         want_bridge = sum(c.receiver == "bridge" for c in cases + replays)

@@ -1,0 +1,73 @@
+"""`trackjam bench budget`: what a per-solve QP budget (`[planner] qp_limit`) costs P3.
+
+Seeded sequential rounds (agents 1..N in id order, each seeing the plans before it) are
+drawn and every P3 instance of them is solved exactly (bnb, no budget, up to the time
+limit) and under each budget, in the same run. Printed per budget: solve time (build +
+search + verification, this process) and the objective's regret against the exact
+optimum, in the objective's own units (a detection is worth w1, an interference costs w2).
+"""
+from __future__ import annotations
+
+import argparse
+from typing import Any
+
+import numpy as np
+
+from companion.bench.instances import make_scenario, sequential_round
+from companion.core.planning.p3 import P3Problem, Weights, solve_p3
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--limits", type=int, nargs="+", default=[25, 50, 100, 200, 400], help="budgets in node QPs")
+    p.add_argument("--agents", type=int, default=9)
+    p.add_argument("--horizon", type=int, default=5)
+    p.add_argument("--family", default="clustered", choices=("clustered", "random"))
+    p.add_argument("--trials", type=int, default=6, help="rounds (each gives `agents` instances)")
+    p.add_argument("--seed", type=int, default=5)
+    p.add_argument("--w1", type=float, default=10.0)
+    p.add_argument("--w2", type=float, default=7.0)
+    p.add_argument("--w3", type=float, default=1.0)
+    p.add_argument("--time-limit", type=float, default=20.0, help="the exact solves' limit (s)")
+
+
+def _row(name: str, times: list[float], regrets: list[float] | None, statuses: list[str]) -> str:
+    t = 1e3 * np.asarray(times)
+    cols = f"{name:>8} {np.median(t):9.2f} {np.percentile(t, 99):9.2f} {t.max():9.2f}"
+    if regrets is None:
+        return cols + f" {'-':>11} {'-':>10} {'-':>9} {sum(s != 'optimal' for s in statuses):>9}"
+    r = np.asarray(regrets)
+    return cols + (f" {r.mean():11.3f} {r.max():10.2f} {np.mean(np.abs(r) < 1e-6):9.2f} "
+                   f"{sum(s != 'optimal' for s in statuses):>9}")
+
+
+def run_budget_bench(args: argparse.Namespace) -> int:
+    from companion.cli.main import UsageError
+
+    if args.trials < 1 or args.agents < 1 or any(L < 1 for L in args.limits):
+        raise UsageError("--trials, --agents and every --limits value must be >= 1")
+    rng = np.random.default_rng(args.seed)
+    weights = Weights(w1=args.w1, w2=args.w2, w3=args.w3)
+    problems: list[P3Problem] = []
+    for _ in range(args.trials):
+        sc = make_scenario(rng, args.agents, args.horizon, args.family, 0, weights, p1_backend="bnb")
+        problems += [p for p, _ in sequential_round(sc, lambda p: solve_p3(p, backend="bnb", qp_limit=max(args.limits)))]
+    exact = [solve_p3(p, backend="bnb", time_limit=args.time_limit) for p in problems]
+    usable = [i for i, e in enumerate(exact) if e.usable and e.objective is not None]
+    print(f"P3 under a QP budget: {len(problems)} instances ({args.trials} {args.family} rounds of {args.agents} agents, "
+          f"T = {args.horizon}, w = ({args.w1:g}, {args.w2:g}, {args.w3:g}), seed {args.seed}); times in ms")
+    print(f"{'budget':>8} {'t p50':>9} {'t p99':>9} {'t max':>9} {'regret mean':>11} {'regret max':>10} "
+          f"{'= exact':>9} {'not opt.':>9}")
+    print(_row("exact", [exact[i].solve_time_s for i in usable], None, [exact[i].status for i in usable]))
+    out: dict[str, Any] = {}
+    for L in args.limits:
+        res = [solve_p3(problems[i], backend="bnb", qp_limit=L) for i in usable]
+        bad = [r for r in res if not r.usable or r.objective is None]
+        if bad:
+            print(f"{L:>8} {len(bad)} solves without a plan: {bad[0].status} {bad[0].message[:120]}")
+            continue
+        regrets = [float(r.objective) - float(exact[i].objective) for r, i in zip(res, usable)]  # type: ignore[arg-type]
+        out[str(L)] = regrets
+        print(_row(str(L), [r.solve_time_s for r in res], regrets, [r.status for r in res]))
+    print("regret = objective under the budget − exact optimum (≥ 0; w1 per lost detection, w2 per extra interference); "
+          "'= exact': share of instances where the budget found the optimum; 'not opt.': stopped by the budget or the limit")
+    return 0
