@@ -135,6 +135,10 @@ def running_team(tmp: Path, text: str, relay: bool = False, agent_edit: Any = No
     sc = tmp / "scenario_in.toml"
     sc.write_text(text)
     plan = prepare(sc, tmp / "run")
+    # no recorder in these runs: a bridge waiting for one would hold step 0 for its whole start timeout (60 s)
+    bridge_text = plan.bridge_file.read_text()
+    assert "wait_for_recorder = true" in bridge_text
+    plan.bridge_file.write_text(bridge_text.replace("wait_for_recorder = true", "wait_for_recorder = false"))
     mav = plan.sitl.mavlink_port_base
     relays: dict[int, UdpRelay] = {}
     for aid, f in plan.agent_files.items():
