@@ -105,7 +105,7 @@ class PlannerIn(Strict):
     # per-solve work budget of the structured P3 ("bnb"), in node QPs; past it the incumbent is flown.
     # Deterministic (a time limit is not: lock-step replays need the same plans under any load) and the
     # same in the companion and the in-process experiment. 0: no budget (exact, to time_limit_s).
-    qp_limit: Annotated[int, Field(ge=0, le=10_000_000)] = 100
+    qp_limit: Annotated[int, Field(ge=0, le=10_000_000)] = 60
 
 
 class EstimationIn(Strict):
