@@ -65,7 +65,9 @@ def test_short_sitl_run_tracks_and_report_rebuilds(tmp_path):
         while (m := tlog.recv_match()) is not None:
             seen[(m.get_type(), m.get_srcComponent())] = seen.get((m.get_type(), m.get_srcComponent()), 0) + 1
         assert seen.get(("HEARTBEAT", 191), 0) >= 1, seen  # the companion's own 1 Hz heartbeat (short wall time)
-        assert seen.get(("SET_POSITION_TARGET_LOCAL_NED", 191), 0) >= 20, seen
+        # at least one per planned step (sent before step_done) plus the 20 Hz stream of wall time, which lock-step
+        # outruns (a whole short run takes 1-3 s of wall time)
+        assert seen.get(("SET_POSITION_TARGET_LOCAL_NED", 191), 0) >= 10, seen
         assert seen.get(("GLOBAL_POSITION_INT", 1), 0) >= 5, seen
     # the recording alone rebuilds the same report
     first = (run / "report.json").read_text()
