@@ -409,7 +409,10 @@ class Bridge:
             if final:
                 return
             control_task = self._plan()
+            w_step = self._wall()
             await self._wait_step_done(self.step)
+            if self.sc.lockstep.max_speedup > 0:
+                await asyncio.sleep(max(0.0, w_step + dt / self.sc.lockstep.max_speedup - self._wall()))
             await _drain_pending_io()
             t0 = self.sim_time
             p0 = self.target.state[:3].copy()

@@ -127,6 +127,9 @@ class LockstepIn(_Strict):
     wait_for_companions: Annotated[int, Field(ge=0)] = 0  # hold step 0 until this many are alive
     wait_for_recorder: bool = False  # and until a recorder is subscribed (so a run's recording starts at step 0)
     start_timeout_s: Positive = 60.0
+    # at most this many times faster than real time (0: as fast as the team steps). A holding team steps in
+    # milliseconds: watched live (console, tests keyed to wall time) the mission would be over, battery and all
+    max_speedup: NonNeg = 0.0
 
 
 class Scenario(_Strict):

@@ -57,6 +57,7 @@ CASES: list[tuple[str, str, Any]] = [
     ("sitl", "duration_steps", 0), ("sitl", "seed", "x"), ("sitl", "sitl.warmup_s", 500.0),
     ("sitl", "sitl.flavours", ["px4", "betaflight", "px4"]), ("sitl", "sitl.mavlink_port_base", 80),
     ("sitl", "sitl.zenoh_port_base", 70000), ("sitl", "sitl.lockstep_deadline_s", 0.0),
+    ("sitl", "sitl.max_speedup", -1.0),
     ("sitl", "safety.fence_margin_m", -2.0), ("sitl", "planner.horizon", 0), ("sitl", "target.goal_m", [1.0]),
     ("sitl", "sitl.unknown", 1),
 ]

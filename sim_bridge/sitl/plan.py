@@ -33,6 +33,7 @@ class SitlIn(Strict):
     gcs_port: Annotated[int, Field(ge=0, le=65000)] = 14550
     zenoh_port_base: Port = 7447  # bridge listens here, companion i on base + i, recorder on base + 200
     lockstep_deadline_s: Annotated[float, Field(gt=0, le=60)] = 10.0
+    max_speedup: Annotated[float, Field(ge=0, le=1e6)] = 0.0  # lock-step at most this × real time (0: unpaced)
     per_solve_budget_s: Annotated[float, Field(gt=0, le=10)] = 0.5
     #: MAVLink 2 signing on every companion <-> autopilot link (32 raw bytes or 64 hex digits; relative to
     #: the scenario file). Empty: unsigned.
@@ -176,7 +177,7 @@ def prepare(scenario_path: str | Path, out_dir: str | Path, realtime: bool = Fal
                                "signing_key_file": sitl.signing_key_file},
                    "zenoh": {"listen": [bridge_ep], "tls_dir": sitl.tls_dir or None},
                    "lockstep": {"deadline_s": sitl.lockstep_deadline_s, "wait_for_companions": len(sc.agents), "wait_for_recorder": True,
-                                "start_timeout_s": 60.0}},
+                                "start_timeout_s": 60.0, "max_speedup": sitl.max_speedup}},
     })
     bridge_file = out / "scenario.toml"
     bridge_file.write_text(dump_toml(scenario), encoding="utf-8")

@@ -30,7 +30,7 @@ def _setpoints_between(tap, t0: float, t1: float) -> int:
 
 def test_heartbeat_loss_and_refused_commands(tmp_path):
     # lock-step with a holding companion runs hundreds of steps per second: the mission must outlast the test
-    text = scenario_text("apfault", 1, ZENOH_BASE, MAV_BASE, steps=10_000)
+    text = scenario_text("apfault", 1, ZENOH_BASE, MAV_BASE, steps=10_000, max_speedup=20.0)
     with running_team(tmp_path, text, relay=True) as team:
         team.wait(lambda: 1 in team.status and team.status[1].mode == "tracking" and team.step() >= 3, 120, "tracking")
         s, tap, key = team.session, team.relays[1].tap, schema.keys.sim_fault(team.mission, 1)  # type: ignore[attr-defined]

@@ -29,7 +29,8 @@ def test_fuzz_zenoh_and_mavlink_against_running_bridge_and_companion(tmp_path):
     import zenoh
 
     rng = np.random.default_rng(2026)
-    text = scenario_text("fuzz", 1, ZENOH_BASE, MAV_BASE, steps=10_000)  # lock-step would outrun the test
+    # paced: unpaced lock-step of one agent runs ~200 steps/s and the vehicle's battery would be flat mid-test
+    text = scenario_text("fuzz", 1, ZENOH_BASE, MAV_BASE, steps=10_000, max_speedup=20.0)
     with running_team(tmp_path, text, relay=True) as team:
         team.wait(lambda: team.step() >= 4 and 1 in team.status, 120, "the team to run 4 steps")
         s = team.session  # type: ignore[attr-defined]
@@ -72,7 +73,11 @@ def test_fuzz_zenoh_and_mavlink_against_running_bridge_and_companion(tmp_path):
         for d in mav_c["bad_data"]:  # pymavlink: one BAD_DATA per datagram of garbage without a start marker
             relay.inject_to_companion(d)
         expect_m += len(mav_c["bad_data"])
-        team.wait(lambda: team.status[1].mavlink_rejected - base_m >= expect_m, 30, "companion garbage count")
+        try:
+            team.wait(lambda: team.status[1].mavlink_rejected - base_m >= expect_m, 30, "companion garbage count")
+        except AssertionError:
+            raise AssertionError(f"garbage: companion counted {team.status[1].mavlink_rejected - base_m} of {expect_m}"
+                                 f" ({team.status[1]})") from None
         time.sleep(1.0)
         got_m = team.status[1].mavlink_rejected - base_m
         assert got_m == expect_m

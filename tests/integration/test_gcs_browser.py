@@ -37,7 +37,7 @@ ARGS = ["--no-sandbox", "--disable-background-networking", "--disable-gpu", "--d
 
 def _scenario(tmp: Path) -> Path:
     text = (ROOT / "config/scenarios/demo.toml").read_text()
-    text = text.replace('mission = "demo"', f'mission = "{MISSION}"').replace("duration_steps = 25", "duration_steps = 400")
+    text = text.replace('mission = "demo"', f'mission = "{MISSION}"').replace("duration_steps = 25", "duration_steps = 5000")
     text = text.replace("failsafe_jammed_steps = 5\n", "")  # the run must not end on its own
     # the whole chase at 12 m instead of 30 m: landing (1 m/s) takes 12 simulated seconds, not 30
     text = text.replace(", 30.0]", ", 12.0]").replace("30.0, 3.0, 3.0, 0.0]", "12.0, 3.0, 3.0, 0.0]")
@@ -105,7 +105,10 @@ def test_console_shows_the_team_lands_it_and_marks_a_dead_companion_lost(tmp_pat
     # this test starts the parts itself, without a recorder: the bridge must not hold step 0 for one
     text = plan.bridge_file.read_text()
     assert "wait_for_recorder = true" in text
-    plan.bridge_file.write_text(text.replace("wait_for_recorder = true", "wait_for_recorder = false"))
+    # paced at 10x real time: an operator watches this one, and unpaced lock-step ran out its mission mid-test
+    assert "max_speedup = 0.0" in text
+    plan.bridge_file.write_text(text.replace("wait_for_recorder = true", "wait_for_recorder = false")
+                                .replace("max_speedup = 0.0", "max_speedup = 10.0"))
     gcs_cfg = write_console_config(plan)
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     bridge = Part("bridge", _python() + ["companion.cli.main", "--log-level", "INFO", "bridge", str(plan.bridge_file)],
