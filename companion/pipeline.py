@@ -31,9 +31,6 @@ COV_FLOOR = 1e-4
 #: the target's P1 as the agents predict it: the exact structured P1 (`p1_structured`, ~1 ms; SCIP takes
 #: 25–500 ms for the same optimum, to 1.7e-7 on 24 seeded instances)
 P1_BACKEND = "bnb"
-#: warm-start each P3 solve from the last plan shifted: exact without a budget (it only prunes); under
-#: `qp_limit` it is the incumbent the budget improves on. The in-process experiment does the same.
-WARM_START = True
 
 
 @dataclass(frozen=True)

@@ -421,7 +421,7 @@ class Companion:
         t1 = time.monotonic()
         result = await self._worker.call(pipeline.plan, self.ps, state, means[:, 0:3], self.tm.goal, peer_plans,
                                          slot.budget_s if not self.lockstep else self.mission.planner.time_limit_s,
-                                         pipeline.shifted_controls(self.my_controls, T) if pipeline.WARM_START else None)
+                                         pipeline.shifted_controls(self.my_controls, T))
         timing["solve_s"] = time.monotonic() - t1
         timing["solver_s"] = float(result.solve_time_s)  # inside the worker; solve_s adds the hand-over
         self.my_controls = result.controls if result.usable else None

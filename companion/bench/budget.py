@@ -9,7 +9,6 @@ optimum, in the objective's own units (a detection is worth w1, an interference 
 from __future__ import annotations
 
 import argparse
-from typing import Any
 
 import numpy as np
 
@@ -58,7 +57,6 @@ def run_budget_bench(args: argparse.Namespace) -> int:
     print(f"{'budget':>8} {'t p50':>9} {'t p99':>9} {'t max':>9} {'regret mean':>11} {'regret max':>10} "
           f"{'= exact':>9} {'not opt.':>9}")
     print(_row("exact", [exact[i].solve_time_s for i in usable], None, [exact[i].status for i in usable]))
-    out: dict[str, Any] = {}
     for L in args.limits:
         res = [solve_p3(problems[i], backend="bnb", qp_limit=L) for i in usable]
         bad = [r for r in res if not r.usable or r.objective is None]
@@ -66,7 +64,6 @@ def run_budget_bench(args: argparse.Namespace) -> int:
             print(f"{L:>8} {len(bad)} solves without a plan: {bad[0].status} {bad[0].message[:120]}")
             continue
         regrets = [float(r.objective) - float(exact[i].objective) for r, i in zip(res, usable)]  # type: ignore[arg-type]
-        out[str(L)] = regrets
         print(_row(str(L), [r.solve_time_s for r in res], regrets, [r.status for r in res]))
     print("regret = objective under the budget − exact optimum (≥ 0; w1 per lost detection, w2 per extra interference); "
           "'= exact': share of instances where the budget found the optimum; 'not opt.': stopped by the budget or the limit")

@@ -55,9 +55,7 @@ def _scenario(n: int, steps: int, horizon: int, seed: int, backend: str, port_sh
 def _round_s(recs: list[dict]) -> float:
     """One step's sequential round: from the first agent's step start to the last agent's step end (all
     companions run on this machine, so their Unix clocks agree); the clock's arrival skew counts too."""
-    if all("wall_start" in r for r in recs):
-        return max(r["wall_start"] + r["duration_s"] for r in recs) - min(r["wall_start"] for r in recs)
-    return max(r["duration_s"] for r in recs)
+    return max(r["wall_start"] + r["duration_s"] for r in recs) - min(r["wall_start"] for r in recs)
 
 
 def run_companion_bench(args: argparse.Namespace) -> int:

@@ -196,7 +196,7 @@ def run_sitl(scenario: str | Path, out_dir: str | Path, *, realtime: bool = Fals
         m = plan.scenario.mission
         subs = [session.declare_subscriber(k, progress.on_sample)
                 for k in (schema.keys.sim_clock(m), schema.keys.sim_truth_all(m), schema.keys.agent_all(m, "estimate"))]
-        last_print, last_step = 0.0, -2
+        last_step = -2
         tty = progress_stream is not None and progress_stream.isatty()
         while True:
             time.sleep(0.2)
@@ -217,7 +217,7 @@ def run_sitl(scenario: str | Path, out_dir: str | Path, *, realtime: bool = Fals
             if wall > timeout_s:
                 raise SitlError(f"run exceeded its {timeout_s:.0f} s timeout at step {progress.step}")
             if progress_stream is not None and progress.step != last_step and (tty or progress.step >= 0):
-                last_print, last_step = wall, progress.step
+                last_step = progress.step
                 with progress.lock:
                     err = "-" if progress.tracking_error is None else f"{progress.tracking_error:5.1f} m"
                     progress_stream.write(

@@ -216,3 +216,13 @@ class TeamWatch:
     def step(self) -> int:
         with self._lock:
             return self._step
+
+    def wait_tracking(self, n: int, parts: list[Part], timeout_s: float) -> None:
+        """Until all n agents report tracking; a part that dies, or the timeout, fails with the parts' log tails."""
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            assert all(p.alive() for p in parts), [p.tail(20) for p in parts if not p.alive()]
+            if self.tracking(n):
+                return
+            time.sleep(0.2)
+        raise AssertionError(f"not all tracking: {self.modes}\n" + "\n".join(p.tail(10) for p in parts))

@@ -69,14 +69,7 @@ def test_userspace_loss_and_delay_steps_within_dt(tmp_path: Path) -> None:
                 p.start(env)
             session = open_session([], [f"tcp/127.0.0.1:{ZB + i}" for i in (0, *IDS)])
             sub = session.declare_subscriber("trackjam/degraded/**", watch.on_sample)
-            deadline = time.monotonic() + 60
-            while time.monotonic() < deadline:
-                assert all(p.alive() for p in parts), [p.tail(20) for p in parts if not p.alive()]
-                if watch.tracking(3):
-                    break
-                time.sleep(0.2)
-            else:
-                raise AssertionError(f"not all tracking: {watch.modes}\n" + "\n".join(p.tail(10) for p in parts))
+            watch.wait_tracking(3, parts, 60)
             imp.enabled = True
             t0 = time.monotonic()
             s0 = watch.step()

@@ -67,14 +67,7 @@ def test_netem_loss_and_delay_steps_within_dt(tmp_path: Path) -> None:
             session = open_session([], [f"tcp/{ZENOH_HOST}:{ZB}"] + [f"tcp/{ZENOH_NS}:{ZB + i}" for i in (1, 2, 3)])
             sub = session.declare_subscriber("trackjam/netem/agent/*/status", watch.on_sample)
             clock_sub = session.declare_subscriber(schema.keys.sim_clock("netem"), watch.on_sample)
-            deadline = time.monotonic() + 120
-            while time.monotonic() < deadline:
-                assert all(p.alive() for p in parts), [p.tail(20) for p in parts if not p.alive()]
-                if watch.tracking(3):
-                    break
-                time.sleep(0.2)
-            else:
-                raise AssertionError(f"not all tracking: {watch.modes}")
+            watch.wait_tracking(3, parts, 120)
             ns.netem(20, 50, 20)
             t0 = time.monotonic()
             s0 = watch.step()

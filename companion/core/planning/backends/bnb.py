@@ -228,7 +228,7 @@ def _search(
     cheapest = pricer.cheapest.tolist()
     heap: list[_Node] = [_Node(root[1] + base0, 0, {}, (), base0, root[0], root[1], True)]
     seq = 0
-    best_val, best_U, best_fixed = (np.inf, None, {}) if incumbent is None else (incumbent[0], incumbent[1], {})
+    best_val, best_U = (np.inf, None) if incumbent is None else (incumbent[0], incumbent[1])
     nodes = 0
 
     def cutoff() -> float:
@@ -312,7 +312,7 @@ def _search(
         nodes += 1
         value, worst = price(node)
         if value < best_val:
-            best_val, best_U, best_fixed = value, node.U, node.fixed
+            best_val, best_U = value, node.U
             cut = cutoff()
         if worst >= 0:
             for child in branch(node, worst, cut):
@@ -326,7 +326,7 @@ def _search(
             value, children = expand(node)
             nodes += 1
             if np.isfinite(value):
-                best_val, best_U, best_fixed = value, node.U, node.fixed
+                best_val, best_U = value, node.U
                 break
             live = [c for c in children if c.evaluated or evaluate(c)]
             if not live:
