@@ -31,7 +31,9 @@ N, VICTIM, KILL_AT, RESTART_AFTER, STEPS = 5, 2, 6, 4, 90
 
 def test_kill_minus_9_one_of_five_and_restart(tmp_path: Path) -> None:
     sc = tmp_path / "chaos.toml"
-    sc.write_text(scenario_text("chaoskill", N, ZENOH_BASE, MAV_BASE, steps=STEPS, particles=150))
+    # paced at 5x real time: the harness acts on the chaos plan at 5 Hz of wall time, and the PX4 HOLD check
+    # counts steps from the kill; unpaced, several steps could pass between the due step and the SIGKILL
+    sc.write_text(scenario_text("chaoskill", N, ZENOH_BASE, MAV_BASE, steps=STEPS, particles=150, max_speedup=5.0))
     run = tmp_path / "run"
     lock = threading.Lock()
     step, first = [-1], [-1]

@@ -70,14 +70,16 @@ def test_fuzz_zenoh_and_mavlink_against_running_bridge_and_companion(tmp_path):
             team.wait(lambda: team.status[1].mavlink_rejected - base_m >= expect_m, 30, f"companion {kind} count")
         time.sleep(1.0)
         assert team.status[1].mavlink_rejected - base_m == expect_m
-        for d in mav_c["bad_data"]:  # pymavlink: one BAD_DATA per datagram of garbage without a start marker
+        # pymavlink: one BAD_DATA per run of garbage without a start marker. Two garbage datagrams the reader
+        # finds buffered together form one run, so each is sent after the previous one was counted
+        for d in mav_c["bad_data"]:
             relay.inject_to_companion(d)
-        expect_m += len(mav_c["bad_data"])
-        try:
-            team.wait(lambda: team.status[1].mavlink_rejected - base_m >= expect_m, 30, "companion garbage count")
-        except AssertionError:
-            raise AssertionError(f"garbage: companion counted {team.status[1].mavlink_rejected - base_m} of {expect_m}"
-                                 f" ({team.status[1]})") from None
+            expect_m += 1
+            try:
+                team.wait(lambda: team.status[1].mavlink_rejected - base_m >= expect_m, 30, "companion garbage count")
+            except AssertionError:
+                raise AssertionError(f"garbage: companion counted {team.status[1].mavlink_rejected - base_m} of "
+                                     f"{expect_m} ({team.status[1]})") from None
         time.sleep(1.0)
         got_m = team.status[1].mavlink_rejected - base_m
         assert got_m == expect_m
