@@ -8,8 +8,9 @@ through this module, yet nothing is reconfigured: the same `127.0.0.1:PORT` exis
   then costs TCP's retransmission timeout (0.2 s, Linux's minimum, doubling per further loss), the
   chunk waits for its slowest segment, and the stream stays in order (head-of-line blocking): what
   20 % netem loss does to a TCP link. Every chunk is also delayed `delay ± jitter` (uniform).
-- MAVLink (UDP): `UdpRelay(..., impair=..., companion_netns=...)` drops each datagram with
-  probability `loss` and delays it `delay ± jitter` (datagrams may reorder, as under netem).
+- MAVLink (UDP): `sim_bridge.udp_relay.UdpRelay(..., impair=..., companion_netns=...)` drops each
+  datagram with probability `loss` and delays it `delay ± jitter` (datagrams may reorder, as under
+  netem); `sim_bridge.udp_relay.ImpairedLinks` puts every companion's links behind both.
 
 `LinkImpairment.enabled` switches the impairment on and off while links stay up.
 """
@@ -278,54 +279,3 @@ def parse_impair(spec: str, rng: np.random.Generator) -> LinkImpairment:
     if not 0 <= vals["loss"] < 100 or vals["delay"] < 0 or not 0 <= vals["jitter"] <= vals["delay"]:
         raise ImpairSpecError("impair: need 0 <= loss < 100 and 0 <= jitter <= delay")
     return LinkImpairment(vals["loss"] / 100, vals["delay"] / 1000, vals["jitter"] / 1000, rng, enabled=True)
-
-
-class ImpairedLinks:
-    """Every companion in its own namespace, its Zenoh and MAVLink links impaired (`trackjam sitl --impair`).
-
-    `zenoh_ports`: every listen port on the host (bridge, recorder, console) plus, per agent, its own;
-    `mavlink_ports`: per agent, the UDP port its companion listens on (the bridge sends there).
-    """
-
-    def __init__(self, impair: LinkImpairment, agent_zenoh: dict[int, int], host_zenoh: list[int],
-                 mavlink_ports: dict[int, int], prefix: str = "tjimp") -> None:
-        self.impair = impair
-        self.ns = CompanionNamespaces(sorted(agent_zenoh), prefix)
-        self._agent_zenoh, self._host_zenoh, self._mav = agent_zenoh, host_zenoh, mavlink_ports
-        self.proxies: list[TcpLinkProxy] = []
-        self.relays: dict[int, object] = {}
-
-    def __enter__(self) -> "ImpairedLinks":
-        from sim_bridge.udp_relay import UdpRelay
-
-        self.ns.__enter__()
-        try:
-            for aid, port in self._agent_zenoh.items():
-                n = self.ns.names[aid]
-                self.proxies.append(TcpLinkProxy(port, self.impair, listen_netns=None, target_netns=n))
-                outs = self._host_zenoh + [p for a, p in self._agent_zenoh.items() if a != aid]
-                self.proxies += [TcpLinkProxy(p, self.impair, listen_netns=n, target_netns=None) for p in outs]
-                self.relays[aid] = UdpRelay(self._mav[aid], self._mav[aid], impair=self.impair,
-                                            companion_netns=n).__enter__()
-        except (OSError, ImpairError):
-            self.__exit__()
-            raise
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        for p in self.proxies:
-            p.close()
-        for r in self.relays.values():
-            r.close()  # type: ignore[attr-defined]
-        self.ns.__exit__()
-
-    def command(self, aid: int, argv: list[str]) -> list[str]:
-        return self.ns.command(aid, argv)
-
-    def summary(self) -> dict[str, float | int]:
-        """What the relays saw: setpoints, their largest |velocity component|, datagrams dropped; TCP links."""
-        speeds = [float(np.max(np.abs(v))) for r in self.relays.values() for _, v in r.tap.setpoints]  # type: ignore[attr-defined]
-        return {"loss": self.impair.loss, "delay_s": self.impair.delay_s, "jitter_s": self.impair.jitter_s,
-                "setpoints": len(speeds), "max_abs_velocity_m_s": max(speeds, default=0.0),
-                "mavlink_dropped": sum(r.dropped for r in self.relays.values()),  # type: ignore[attr-defined]
-                "zenoh_tcp_links": sum(p.connections for p in self.proxies)}

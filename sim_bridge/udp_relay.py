@@ -10,6 +10,7 @@ gap between setpoints. `inject_to_companion` / `inject_to_bridge` send extra dat
 the link (as the vehicle / as the companion would). One thread, `select` on two sockets.
 With `impair` (`sim_bridge.impair.LinkImpairment`), each datagram either way is dropped or
 delayed; `companion_netns` puts the companion side in that network namespace (same address).
+`ImpairedLinks` puts every companion of a SITL run behind such relays and `impair.TcpLinkProxy`s.
 """
 from __future__ import annotations
 
@@ -19,12 +20,10 @@ import socket
 import threading
 import time
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING
-
+import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
-if TYPE_CHECKING:
-    from sim_bridge.impair import LinkImpairment
+from sim_bridge.impair import CompanionNamespaces, DelayLine, ImpairError, LinkImpairment, TcpLinkProxy, socket_in_netns
 
 log = logging.getLogger(__name__)
 
@@ -60,8 +59,6 @@ class UdpRelay:
         self.vehicle_sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.vehicle_sock.bind((host, vehicle_port))
         if companion_netns is not None:
-            from sim_bridge.impair import socket_in_netns
-
             self.companion_sock = socket_in_netns(companion_netns, socket.SOCK_DGRAM)
         else:
             self.companion_sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -77,8 +74,6 @@ class UdpRelay:
         self.dropped = 0
         self._line = None
         if impair is not None:
-            from sim_bridge.impair import DelayLine
-
             self._line = DelayLine(f"udp-delay-{vehicle_port}")
 
     def __enter__(self) -> "UdpRelay":
@@ -155,3 +150,52 @@ class UdpRelay:
                     self.tap.last_setpoint_datagram = data
                 elif name == "COMMAND_LONG":
                     self.tap.commands.append((now, m.command, m.param1))
+
+
+class ImpairedLinks:
+    """Every companion in its own namespace, its Zenoh and MAVLink links impaired (`trackjam sitl --impair`).
+
+    `zenoh_ports`: every listen port on the host (bridge, recorder, console) plus, per agent, its own;
+    `mavlink_ports`: per agent, the UDP port its companion listens on (the bridge sends there).
+    """
+
+    def __init__(self, impair: LinkImpairment, agent_zenoh: dict[int, int], host_zenoh: list[int],
+                 mavlink_ports: dict[int, int], prefix: str = "tjimp") -> None:
+        self.impair = impair
+        self.ns = CompanionNamespaces(sorted(agent_zenoh), prefix)
+        self._agent_zenoh, self._host_zenoh, self._mav = agent_zenoh, host_zenoh, mavlink_ports
+        self.proxies: list[TcpLinkProxy] = []
+        self.relays: dict[int, UdpRelay] = {}
+
+    def __enter__(self) -> "ImpairedLinks":
+        self.ns.__enter__()
+        try:
+            for aid, port in self._agent_zenoh.items():
+                n = self.ns.names[aid]
+                self.proxies.append(TcpLinkProxy(port, self.impair, listen_netns=None, target_netns=n))
+                outs = self._host_zenoh + [p for a, p in self._agent_zenoh.items() if a != aid]
+                self.proxies += [TcpLinkProxy(p, self.impair, listen_netns=n, target_netns=None) for p in outs]
+                self.relays[aid] = UdpRelay(self._mav[aid], self._mav[aid], impair=self.impair,
+                                            companion_netns=n).__enter__()
+        except (OSError, ImpairError):
+            self.__exit__()
+            raise
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        for p in self.proxies:
+            p.close()
+        for r in self.relays.values():
+            r.close()
+        self.ns.__exit__()
+
+    def command(self, aid: int, argv: list[str]) -> list[str]:
+        return self.ns.command(aid, argv)
+
+    def summary(self) -> dict[str, float | int]:
+        """What the relays saw: setpoints, their largest |velocity component|, datagrams dropped; TCP links."""
+        speeds = [float(np.max(np.abs(v))) for r in self.relays.values() for _, v in r.tap.setpoints]
+        return {"loss": self.impair.loss, "delay_s": self.impair.delay_s, "jitter_s": self.impair.jitter_s,
+                "setpoints": len(speeds), "max_abs_velocity_m_s": max(speeds, default=0.0),
+                "mavlink_dropped": sum(r.dropped for r in self.relays.values()),
+                "zenoh_tcp_links": sum(p.connections for p in self.proxies)}

@@ -111,7 +111,7 @@ def _draw_obstacles(rng: np.random.Generator, n: int, target: Array, goal: Array
 
 def make_scenario(
     rng: np.random.Generator, n_agents: int, horizon: int, family: str = "random", n_obstacles: int = 0,
-    weights: Weights = Weights(), p1_backend: str = "scip",
+    weights: Weights = Weights(), p1_backend: str = "bnb",
 ) -> Scenario:
     """Draw one scenario; the target prediction is the target's exact P1 plan toward its goal."""
     if family not in FAMILIES:

@@ -18,8 +18,8 @@ from typing import Any
 import numpy as np
 
 from companion.bench.instances import Scenario, make_scenario, sequential_round
-from companion.core.planning.backends import BackendUnavailable, get_backend
-from companion.core.planning.p2 import solve_p2
+from companion.core.planning.backends import BackendUnavailable, backend_form, get_backend
+from companion.core.planning.p2 import P2_BACKEND, solve_p2
 from companion.core.planning.p3 import Weights, solve_p3
 
 log = logging.getLogger(__name__)
@@ -111,8 +111,8 @@ def _compare(primary: _Side, baseline: _Side) -> dict[str, Any]:
 def run_config(cfg: Config, trials: int, rng: np.random.Generator, backend: str, baseline: str | None,
                time_limit: float, with_p2: bool) -> dict[str, Any]:
     sides = {k: _Side() for k in ("p3", "p3_base", "p2", "p2_base")}
-    # A structured backend (bnb) solves P3 only; P2 is a generic MIQP and goes to SCIP.
-    p2_backend = "scip" if getattr(get_backend(backend), "structured", False) else backend
+    # P2 has an MIQP form only: a disjunctive backend (bnb) hands it to SCIP.
+    p2_backend = backend if backend_form(backend) == "miqp" else P2_BACKEND
     weights = Weights(w3=cfg.w3)
     for _ in range(trials):
         scenario: Scenario = make_scenario(rng, cfg.n_agents, cfg.horizon, cfg.family, cfg.n_obstacles, weights)

@@ -2,11 +2,42 @@
 from __future__ import annotations
 
 import argparse
+import importlib
+from collections.abc import Sequence
 
 
-def add_arguments(p: argparse.ArgumentParser) -> None:
+# bench -> (help, "module:function" adding its arguments, or None for the ones defined here)
+BENCHES: dict[str, tuple[str, str | None]] = {
+    "planner": ("P3/P2 solve times on seeded instances (Table 1 configurations)", None),
+    "table1": ("the paper's Table 1: centralized P2 vs distributed P3 solve times", None),
+    "bridge": ("SITL bridge: CPU per vehicle per simulated second, lock-step speed-up",
+               "sim_bridge.bench:add_bench_arguments"),
+    "companion": ("step latency per agent and setpoint-stream gaps in lock-step SITL",
+                  "sim_bridge.sitl.bench:add_bench_arguments"),
+    "resources": ("one companion's CPU and peak RSS in a 9-agent, T = 5 lock-step run",
+                  "sim_bridge.sitl.resources:add_arguments"),
+    "budget": ("P3 under a per-solve QP budget against the exact optimum: time and regret",
+               "companion.bench.budget:add_arguments"),
+}
+
+
+def add_arguments(p: argparse.ArgumentParser, argv: Sequence[str] | None = None) -> None:
+    """Every bench is listed; only the one `argv` (the words after `bench`) names has its arguments
+    loaded, so `trackjam bench planner` never imports the SITL harness. `argv` None: load all."""
     sub = p.add_subparsers(dest="bench", required=True, metavar="BENCH")
-    planner = sub.add_parser("planner", help="P3/P2 solve times on seeded instances (Table 1 configurations)")
+    chosen = None if argv is None else next((a for a in argv if not a.startswith("-")), None)
+    for name, (help_text, adder) in BENCHES.items():
+        bp = sub.add_parser(name, help=help_text, description=help_text)
+        if argv is not None and name != chosen:
+            continue
+        if adder is None:
+            _LOCAL[name](bp)
+        else:
+            module, fn = adder.split(":")
+            getattr(importlib.import_module(module), fn)(bp)
+
+
+def _planner_arguments(planner: argparse.ArgumentParser) -> None:
     planner.add_argument("--trials", type=int, default=20)
     planner.add_argument("--seed", type=int, default=2022)
     planner.add_argument("--backend", default=None, help="backend under test (default: the default backend)")
@@ -15,32 +46,21 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     planner.add_argument("--quick", action="store_true", help="a small subset of configurations")
     planner.add_argument("--no-p2", action="store_true", help="skip the centralized P2 solves")
     planner.add_argument("--json", default=None, help="also write the table to this JSON file")
-    table1 = sub.add_parser("table1", help="the paper's Table 1: centralized P2 vs distributed P3 solve times")
+    planner.add_argument("--only", default=None, help="comma-separated texts: run only configurations whose name contains one of them")
+
+
+def _table1_arguments(table1: argparse.ArgumentParser) -> None:
     table1.add_argument("--trials", type=int, default=20, help="random instances per (agents, T) (paper: 20)")
     table1.add_argument("--seed", type=int, default=2022)
-    table1.add_argument("--backend", default="scip")
+    table1.add_argument("--backend", default="scip", help="one MIQP solver for P2 and P3, as in the paper (cross-check)")
     table1.add_argument("--baseline", default="gurobi", help="also time this backend when installed ('none' to skip)")
     table1.add_argument("--time-limit", type=float, default=60.0, help="per-solve time limit (s)")
     table1.add_argument("--mip-gap", type=float, default=1e-4, help="relative gap (1e-4: Gurobi's default, as in the paper)")
     table1.add_argument("--no-p2", action="store_true", help="skip the centralized P2 solves")
     table1.add_argument("--json", default=None, help="also write the table to this JSON file")
-    bridge = sub.add_parser("bridge", help="SITL bridge: CPU per vehicle per simulated second, lock-step speed-up")
-    from sim_bridge.bench import add_bench_arguments
 
-    add_bench_arguments(bridge)
-    comp = sub.add_parser("companion", help="step latency per agent and setpoint-stream gaps in lock-step SITL")
-    from sim_bridge.sitl.bench import add_bench_arguments as add_companion_bench_arguments
 
-    add_companion_bench_arguments(comp)
-    resources = sub.add_parser("resources", help="one companion's CPU and peak RSS in a 9-agent, T = 5 lock-step run")
-    from sim_bridge.sitl.resources import add_arguments as add_resource_arguments
-
-    add_resource_arguments(resources)
-    budget = sub.add_parser("budget", help="P3 under a per-solve QP budget against the exact optimum: time and regret")
-    from companion.bench.budget import add_arguments as add_budget_arguments
-
-    add_budget_arguments(budget)
-    planner.add_argument("--only", default=None, help="comma-separated texts: run only configurations whose name contains one of them")
+_LOCAL = {"planner": _planner_arguments, "table1": _table1_arguments}
 
 
 def run(args: argparse.Namespace) -> int:

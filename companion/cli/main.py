@@ -8,9 +8,11 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import inspect
 import logging
 import sys
 from collections.abc import Sequence
+from typing import Any
 
 from companion.cli.errors import UsageError
 
@@ -29,24 +31,46 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
 }
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(argv: Sequence[str] | None = None) -> argparse.ArgumentParser:
+    """The parser for `argv`: every subcommand is listed, but only the one `argv` names is loaded
+    (its module's `add_arguments`), so `trackjam --help` and `trackjam plan ...` import no SITL
+    harness, bench or console. Without `argv` every subcommand is loaded (for docs and tests)."""
     parser = argparse.ArgumentParser(prog="trackjam", description=__doc__.splitlines()[0])
     parser.add_argument("--log-level", default="WARNING", help="python logging level")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    chosen = None if argv is None else _chosen_command(argv)
     for name, (module, help_text) in SUBCOMMANDS.items():
-        p = sub.add_parser(name, help=help_text)
+        p = sub.add_parser(name, help=help_text, description=help_text)
         p.set_defaults(_module=module)
-        _module_add_arguments(module, p)
+        if argv is None:
+            importlib.import_module(module).add_arguments(p)
+        elif name == chosen:
+            _add_arguments(importlib.import_module(module), p, argv)
     return parser
 
 
-def _module_add_arguments(module: str, parser: argparse.ArgumentParser) -> None:
-    mod = importlib.import_module(module)
-    mod.add_arguments(parser)
+def _add_arguments(mod: Any, parser: argparse.ArgumentParser, argv: Sequence[str]) -> None:
+    """`mod.add_arguments(parser)`, with the words after the subcommand when it takes them (nested lazy loading)."""
+    if "argv" in inspect.signature(mod.add_arguments).parameters:
+        words = list(argv)
+        at = words.index(parser.prog.split()[-1]) if parser.prog.split()[-1] in words else len(words)
+        mod.add_arguments(parser, words[at + 1:])
+    else:
+        mod.add_arguments(parser)
+
+
+def _chosen_command(argv: Sequence[str]) -> str | None:
+    """The subcommand `argv` names (the first word that is not a global option or its value)."""
+    pre = argparse.ArgumentParser(add_help=False)
+    pre.add_argument("--log-level")
+    pre.add_argument("command", nargs="?")
+    known, _ = pre.parse_known_args(list(argv))
+    return known.command if known.command in SUBCOMMANDS else None
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = build_parser()
+    argv = sys.argv[1:] if argv is None else list(argv)
+    parser = build_parser(argv)
     args = parser.parse_args(argv)
     logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s")
     mod = importlib.import_module(args._module)

@@ -22,9 +22,10 @@ from typing import Any, TextIO
 import numpy as np
 
 from companion import pipeline, schema
-from sim_bridge.impair import ImpairedLinks, ImpairError, ImpairSpecError
+from sim_bridge.impair import ImpairError, ImpairSpecError
 from sim_bridge.sitl.netns import NetnsError
 from sim_bridge.sitl.plan import RunPlan, prepare
+from sim_bridge.udp_relay import ImpairedLinks
 
 log = logging.getLogger(__name__)
 

@@ -8,8 +8,8 @@ import pytest
 
 from companion.bench.instances import make_scenario, sequential_round
 from companion.core.geometry import Cuboid
-from companion.core.planning.backends.bnb import branch_and_bound, p3_disjunctive
-from companion.core.planning.p3 import Weights, solve_p3
+from companion.core.planning.backends.bnb import branch_and_bound
+from companion.core.planning.p3 import Weights, p3_disjunctive, solve_p3
 
 HAVE_GUROBI = importlib.util.find_spec("gurobipy") is not None
 
@@ -104,7 +104,7 @@ def test_unavoidable_obstacle_is_infeasible() -> None:
 
 def test_position_maps_match_rollout(rng: np.random.Generator) -> None:
     from companion.core.models import PointMassModel
-    from companion.core.planning.backends.bnb import position_maps
+    from companion.core.planning.condensed import position_maps
 
     model = PointMassModel(0.5, 0.3, 2.0)
     s0, U = rng.normal(size=6), rng.normal(size=(7, 3))
@@ -133,7 +133,7 @@ def test_open_node_limit_stops_like_a_deadline(monkeypatch: pytest.MonkeyPatch) 
     rounds = _round(41, 7, 5, "clustered", 2, 0.001)
     problem, exact = max(rounds, key=lambda pr: pr[1].extra["qps"])
     monkeypatch.setattr(bnb, "MAX_OPEN_NODES", 3)
-    res = bnb.branch_and_bound(bnb.p3_disjunctive(problem), probe_after=None)
+    res = bnb.branch_and_bound(p3_disjunctive(problem), probe_after=None)
     assert res.U is not None and res.status in ("time_limit", "optimal")
     assert res.objective >= exact.objective - 1e-6 * max(1.0, abs(exact.objective))
 

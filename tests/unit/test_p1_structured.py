@@ -7,7 +7,7 @@ import pytest
 from companion.core.geometry import Cuboid
 from companion.core.models import PointMassModel
 from companion.core.planning.p1 import P1Problem, solve_p1
-from companion.core.planning.p1_structured import p1_disjunctive
+from companion.core.planning.p1 import p1_disjunctive
 
 from .test_p1 import _oracle_p1
 

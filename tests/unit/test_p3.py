@@ -99,20 +99,19 @@ def test_plan_fields_and_verification_catches_tampering():
     assert res.detections.shape == (5,) and res.interference.shape == (5,)
     det, inter = count_events(problem, res.positions)
     assert np.array_equal(det, res.detections)
-    ok = verify.check_trajectory(MODEL, problem.agent_state, res.positions, res.velocities, res.controls,
-                                 20.0, 25.0, (), 1e-3)
+    Phi, Gamma, s0 = MODEL.Phi, MODEL.Gamma, problem.agent_state
+    ok = verify.check_trajectory(Phi, Gamma, s0, res.positions, res.velocities, res.controls, 20.0, 25.0)
     assert ok == []
     bad_ctl = res.controls.copy()
     bad_ctl[1, 0] = 30.0
-    assert any("input" in p for p in verify.check_trajectory(MODEL, problem.agent_state, res.positions,
-                                                               res.velocities, bad_ctl, 20.0, 25.0, (), 1e-3))
+    assert any("input" in p for p in verify.check_trajectory(Phi, Gamma, s0, res.positions, res.velocities, bad_ctl,
+                                                               20.0, 25.0))
     moved = res.positions.copy()
     moved[2] += 1.0
-    assert any("dynamics" in p for p in verify.check_trajectory(MODEL, problem.agent_state, moved,
-                                                                  res.velocities, res.controls, 20.0, 25.0, (), 1e-3))
+    assert any("dynamics" in p for p in verify.check_trajectory(Phi, Gamma, s0, moved, res.velocities, res.controls,
+                                                                  20.0, 25.0))
     box = Cuboid(tuple(res.positions[3] - 1), tuple(res.positions[3] + 1))
-    assert any("obstacle" in p for p in verify.check_trajectory(MODEL, problem.agent_state, res.positions,
-                                                                  res.velocities, res.controls, 20.0, 25.0, [box], 1e-3))
+    assert any("obstacle" in p for p in verify.check_outside([box.halfspaces()], res.positions, 1e-3))
 
 
 def test_obstacle_is_avoided_at_every_step():

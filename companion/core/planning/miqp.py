@@ -3,16 +3,21 @@
     min ½ xᵀ P x + qᵀ x + r
     s.t. A_ub x ≤ b_ub,  A_eq x = b_eq,  lb ≤ x ≤ ub,  x_i ∈ {0, 1} for binary i
 
-Formulations (P1, P2, P3) build one of these; backends solve it. Keeping the
-model as plain arrays lets every backend, and the verifier, see the same numbers.
+Formulations (P1, P2, P3) build one of these for the MIQP backends (SCIP, Gurobi); the
+structured backend takes the other generic form (`disjunctive`). scipy.sparse is loaded
+when a model is built, so a drone that plans with the disjunctive form never loads it.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+from typing import TYPE_CHECKING
+
 import numpy as np
-import scipy.sparse as sp
 from numpy.typing import NDArray
+
+if TYPE_CHECKING:
+    import scipy.sparse as sp
 
 Array = NDArray[np.float64]
 Index = NDArray[np.intp]
@@ -43,6 +48,23 @@ class MIQP:
     def objective(self, x: Array) -> float:
         x = np.asarray(x, float)
         return float(0.5 * x @ (self.P @ x) + self.q @ x + self.r)
+
+
+@dataclass(frozen=True)
+class MIQPLayout:
+    """Where a vehicle's plan and the problem's claims sit in x: `states` (T, 6) and `controls` (T, 3)
+    indices, and per cost-carrying indicator (by `disjunctive.ClaimKey`) its index and cost per unit."""
+
+    states: Index
+    controls: Index
+    claims: dict[tuple[str, int, int | None], tuple[int, float]] = field(default_factory=dict)
+
+    def decode(self, x: Array) -> tuple[Array, Array, Array]:
+        s = x[self.states]
+        return s[:, 0:3], s[:, 3:6], x[self.controls]
+
+    def claimed_costs(self, x: Array) -> dict[tuple[str, int, int | None], float]:
+        return {k: c * float(round(x[i])) for k, (i, c) in self.claims.items()}
 
 
 @dataclass(frozen=True)
@@ -117,6 +139,8 @@ class MIQPBuilder:
 
     @staticmethod
     def _matrix(rows: list[tuple[Index, Array, float]], n: int) -> tuple[sp.csr_matrix, Array]:
+        import scipy.sparse as sp
+
         if not rows:
             return sp.csr_matrix((0, n)), np.zeros(0)
         indptr = np.cumsum([0] + [len(r[0]) for r in rows])
@@ -127,6 +151,8 @@ class MIQPBuilder:
         return A, np.array([r[2] for r in rows])
 
     def build(self) -> MIQP:
+        import scipy.sparse as sp
+
         n = self.n
         A_ub, b_ub = self._matrix(self._ub_rows, n)
         A_eq, b_eq = self._matrix(self._eq_rows, n)

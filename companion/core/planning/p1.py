@@ -5,11 +5,19 @@
 The simulated target flies it; the agents solve it too, at the fused
 estimate, to predict the target's controls (ARCHITECTURE, target motion model).
 Without obstacles it is a convex QP (strictly convex for λ > 0: a unique optimum).
+
+Two generic forms of the same problem: the big-M MIQP (`build_p1`, for SCIP and Gurobi)
+and the disjunctive QP in the controls (`p1_disjunctive`, for the structured `bnb`):
+
+    min ‖a_T + G_T U − G_o‖² + λ Σ_{τ=1}^{T−1} ‖u_τ − u_{τ−1}‖²,  |u| ≤ u_max,  |c + V U| ≤ v_max
+
+plus, per obstacle ψ and step τ whose cuboid the reachable box meets, the disjunction
+"outside through face l" (A_l p ≥ B_l + ε, the MIQP's margin). With no obstacle in reach
+the search is one convex QP; with λ > 0 its optimum is unique and equals SCIP's on the MIQP.
 """
 from __future__ import annotations
 
-import time
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -18,11 +26,14 @@ from numpy.typing import NDArray
 from companion.core.geometry import Cuboid
 from companion.core.models import PointMassModel
 from companion.core.planning import verify
-from companion.core.planning.backends import get_backend
-from companion.core.planning.disjunctions import DEFAULT_MARGIN_M, penalise_inside
-from companion.core.planning.miqp import MIQP, MIQPBuilder
+from companion.core.planning.backends import DEFAULT_BACKEND
+from companion.core.planning.condensed import obstacle_disjunctions, position_maps, speed_rows
+from companion.core.planning.dispatch import solve
+from companion.core.planning.disjunctions import DEFAULT_MARGIN_M, penalise_inside, reachable_position_box
+from companion.core.planning.disjunctive import ClaimKey, DisjunctiveQP
+from companion.core.planning.miqp import MIQP, MIQPBuilder, MIQPLayout
 from companion.core.planning.result import PlanResult
-from companion.core.planning.trajectory import InfeasibleBounds, TrajectoryVars, add_trajectory
+from companion.core.planning.trajectory import TrajectoryVars, add_trajectory
 
 Array = NDArray[np.float64]
 
@@ -53,14 +64,43 @@ class P1Problem:
             if a.shape != shape or not np.all(np.isfinite(a)):
                 raise ValueError(f"{name} must be a finite array of shape {shape}")
 
+    @property
+    def initial_state(self) -> Array:
+        return np.asarray(self.state, float)
+
+    def obstacle_halfspaces(self) -> list[tuple[Array, Array]]:
+        return [o.halfspaces() for o in self.obstacles]
+
+    def miqp_form(self) -> tuple[MIQP, MIQPLayout]:
+        miqp, traj = build_p1(self)
+        return miqp, MIQPLayout(traj.states, traj.controls)
+
+    def disjunctive_form(self) -> DisjunctiveQP:
+        return p1_disjunctive(self)
+
+    def score(self, positions: Array, controls: Array) -> float:
+        """The P1 objective of a plan (eq. mission_objective)."""
+        return float(np.sum((positions[-1] - self.goal) ** 2)) + \
+            self.smoothing * float(np.sum(np.diff(controls, axis=0) ** 2))
+
+    def check(self, positions: Array, controls: Array, claims: Mapping[ClaimKey, float],
+              objective: float | None) -> list[str]:
+        """Obstacles at every step and the objective against the plan's score (P1 has no cost claims)."""
+        return verify.check_outside(self.obstacle_halfspaces(), positions, self.margin) + \
+            verify.check_objective(objective, self.score(positions, controls))
+
+    def events(self, positions: Array) -> tuple[NDArray[np.int_], NDArray[np.int_]]:
+        zeros = np.zeros(self.horizon, dtype=int)  # P1 has no detections or peers
+        return zeros, zeros
+
 
 def build_p1(problem: P1Problem) -> tuple[MIQP, TrajectoryVars]:
+    """P1 as a big-M MIQP; raises trajectory.InfeasibleBounds if no plan can meet the speed bound."""
     b = MIQPBuilder()
     T = problem.horizon
     traj = add_trajectory(b, "x", problem.model, problem.state, T, problem.v_max, problem.u_max)
     for tau in range(T):
-        for o, obstacle in enumerate(problem.obstacles):
-            A, B = obstacle.halfspaces()
+        for o, (A, B) in enumerate(problem.obstacle_halfspaces()):
             penalise_inside(b, f"obs{tau}.{o}", traj.position(tau), A, B, problem.margin, hard=True)
     b.add_squared_distance_cost(traj.states[T - 1, 0:3], problem.goal, 1.0)
     if problem.smoothing > 0:
@@ -69,33 +109,32 @@ def build_p1(problem: P1Problem) -> tuple[MIQP, TrajectoryVars]:
     return b.build(), traj
 
 
+def p1_disjunctive(problem: P1Problem) -> DisjunctiveQP:
+    """P1 as a disjunctive QP in the controls (see the module docstring)."""
+    T, m = problem.horizon, problem.model
+    s0 = np.asarray(problem.state, float)
+    a, G, c, V = position_maps(m, s0, T)
+    n = 3 * T
+    GT = G[T - 1]
+    d0 = a[T - 1] - np.asarray(problem.goal, float)
+    H = 2.0 * GT.T @ GT
+    f = 2.0 * GT.T @ d0
+    r = float(d0 @ d0)
+    if problem.smoothing > 0 and T > 1:
+        Dm = np.zeros((3 * (T - 1), n))  # rows: u_τ − u_{τ−1}, τ = 1..T−1
+        idx = np.arange(3 * (T - 1))
+        Dm[idx, idx + 3] = 1.0
+        Dm[idx, idx] = -1.0
+        H = H + 2.0 * problem.smoothing * Dm.T @ Dm
+    A0, lo0, hi0 = speed_rows(c, V, problem.v_max)
+    p_lo, p_hi, _, _ = reachable_position_box(s0, T, m.dt, m.phi, m.gamma, problem.v_max, problem.u_max)
+    disj = obstacle_disjunctions(problem.obstacle_halfspaces(), a, G, p_lo, p_hi, problem.margin)
+    u = np.full(n, problem.u_max)
+    return DisjunctiveQP(H, f, r, -u, u, A0, lo0, hi0, tuple(disj))
+
+
 def solve_p1(
-    problem: P1Problem, backend: str = "scip", time_limit: float | None = None, mip_gap: float = 1e-9
+    problem: P1Problem, backend: str = DEFAULT_BACKEND, time_limit: float | None = None, mip_gap: float = 1e-9
 ) -> PlanResult:
-    """Build, solve and verify P1; `controls` of the result are u_t..u_{t+T−1}.
-
-    A backend marked `structured` ("bnb") solves P1 as a QP in the controls with the
-    obstacle disjunctions branched exactly (`p1_structured`); others solve the MIQP.
-    """
-    if getattr(get_backend(backend), "structured", False):
-        from companion.core.planning.p1_structured import solve_p1_bnb
-
-        return solve_p1_bnb(problem, time_limit=time_limit)
-    t0 = time.perf_counter()
-    try:
-        miqp, traj = build_p1(problem)
-    except InfeasibleBounds as exc:
-        return PlanResult("infeasible", None, None, None, None, None, None, time.perf_counter() - t0, None, backend, str(exc))
-    out = get_backend(backend).solve(miqp, time_limit=time_limit, mip_gap=mip_gap)
-    elapsed = time.perf_counter() - t0
-    if out.x is None:
-        return PlanResult(out.status, None, None, None, None, None, None, elapsed, out.gap, out.backend, out.message, miqp.n_binary)
-    pos, vel, ctl = traj.decode(out.x)
-    problems = verify.check_trajectory(problem.model, problem.state, pos, vel, ctl, problem.v_max, problem.u_max,
-                                       problem.obstacles, problem.margin)
-    if problems:
-        return PlanResult("error", out.objective, None, None, None, None, None, elapsed, out.gap, out.backend,
-                          "plan failed verification: " + "; ".join(problems), miqp.n_binary)
-    zeros = np.zeros(problem.horizon, dtype=int)
-    return PlanResult(out.status, out.objective, pos, vel, ctl, zeros, zeros, elapsed, out.gap, out.backend,
-                      out.message, miqp.n_binary)
+    """Solve and verify P1 (`dispatch.solve`); `controls` of the result are u_t..u_{t+T−1}."""
+    return solve(problem, backend=backend, time_limit=time_limit, mip_gap=mip_gap)

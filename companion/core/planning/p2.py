@@ -27,7 +27,7 @@ from numpy.typing import NDArray
 from companion.core.geometry import Cuboid, max_violation
 from companion.core.models import PointMassModel
 from companion.core.planning import verify
-from companion.core.planning.backends import get_backend
+from companion.core.planning.backends import backend_form, get_backend
 from companion.core.planning.disjunctions import DEFAULT_MARGIN_M, Affine3, penalise_inside, reward_inside
 from companion.core.planning.miqp import MIQP, MIQPBuilder
 from companion.core.planning.p3 import P3Problem, Weights, _check_array, count_events
@@ -35,6 +35,8 @@ from companion.core.planning.trajectory import InfeasibleBounds, TrajectoryVars,
 from companion.core.planning.result import PlanResult
 
 Array = NDArray[np.float64]
+
+P2_BACKEND = "scip"  # P2 is the paper's centralized comparison (Table 1), built as an MIQP only
 
 
 @dataclass(frozen=True)
@@ -83,15 +85,15 @@ class P2Layout:
     interference: dict[tuple[int, int, int], int]  # (τ, k_low, k_high) -> κ̃ of the unordered pair
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class P2Result:
     """Joint solve outcome; `plans[k]` is agent k's PlanResult (its objective is its own eq. mi share)."""
 
     status: str
-    objective: float | None
-    plans: tuple[PlanResult, ...]
+    objective: float | None = None
+    plans: tuple[PlanResult, ...] = ()
     solve_time_s: float
-    gap: float | None
+    gap: float | None = None
     backend: str
     message: str = ""
     n_binaries: int = 0
@@ -175,26 +177,32 @@ def _check_pairs(problem: P2Problem, layout: P2Layout, x: Array, positions: list
 
 
 def solve_p2(
-    problem: P2Problem, backend: str = "scip", time_limit: float | None = None, mip_gap: float = 1e-9
+    problem: P2Problem, backend: str = P2_BACKEND, time_limit: float | None = None, mip_gap: float = 1e-9
 ) -> P2Result:
-    """Build, solve and verify P2; a plan failing verification makes the whole result status "error"."""
+    """Build, solve and verify P2 (MIQP form only); a plan failing verification makes the whole result
+    status "error". A backend of another form is a ValueError."""
+    if backend_form(backend) != "miqp":
+        raise ValueError(f"P2 has an MIQP form only: backend {backend!r} does not take it (use 'scip' or 'gurobi')")
     t0 = time.perf_counter()
     try:
         miqp, layout = build_p2(problem)
     except InfeasibleBounds as exc:
-        return P2Result("infeasible", None, (), time.perf_counter() - t0, None, backend, str(exc))
+        return P2Result(status="infeasible", solve_time_s=time.perf_counter() - t0, backend=backend, message=str(exc))
     out = get_backend(backend).solve(miqp, time_limit=time_limit, mip_gap=mip_gap)
     elapsed = time.perf_counter() - t0
     if out.x is None:
-        return P2Result(out.status, None, (), elapsed, out.gap, out.backend, out.message, miqp.n_binary)
+        return P2Result(status=out.status, solve_time_s=elapsed, gap=out.gap, backend=out.backend, message=out.message,
+                        n_binaries=miqp.n_binary)
     D, C = problem.agent_problem(0).detection_polytope()
     decoded = [traj.decode(out.x) for traj in layout.trajs]
     positions = [d[0] for d in decoded]
     problems: list[str] = []
     plans = []
     for k, (pos, vel, ctl) in enumerate(decoded):
-        own = verify.check_trajectory(problem.model, np.asarray(problem.agent_states)[k], pos, vel, ctl,
-                                      problem.v_max, problem.u_max, problem.obstacles, problem.margin)
+        m = problem.model
+        own = verify.check_trajectory(m.Phi, m.Gamma, np.asarray(problem.agent_states, float)[k], pos, vel, ctl,
+                                      problem.v_max, problem.u_max)
+        own += verify.check_outside([o.halfspaces() for o in problem.obstacles], pos, problem.margin)
         for tau in range(problem.horizon - 1):
             idx = layout.detection.get((k, tau))
             if idx is not None and out.x[idx] > 0.5 and \
@@ -207,9 +215,12 @@ def solve_p2(
         w = problem.weights
         share = float(-w.w1 * det[:-1].sum() + w.w2 * inter[:-1].sum()
                       + w.w3 * np.sum((pos[-1] - problem.goal) ** 2))
-        plans.append(PlanResult(out.status, share, pos, vel, ctl, det, inter, elapsed, out.gap, out.backend, out.message))
+        plans.append(PlanResult(status=out.status, objective=share, positions=pos, velocities=vel, controls=ctl,
+                                detections=det, interference=inter, solve_time_s=elapsed, gap=out.gap,
+                                backend=out.backend, message=out.message))
     problems += _check_pairs(problem, layout, out.x, positions)
     if problems:
-        return P2Result("error", out.objective, (), elapsed, out.gap, out.backend,
-                        "plan failed verification: " + "; ".join(problems), miqp.n_binary)
-    return P2Result(out.status, out.objective, tuple(plans), elapsed, out.gap, out.backend, out.message, miqp.n_binary)
+        return P2Result(status="error", objective=out.objective, solve_time_s=elapsed, gap=out.gap, backend=out.backend,
+                        message="plan failed verification: " + "; ".join(problems), n_binaries=miqp.n_binary)
+    return P2Result(status=out.status, objective=out.objective, plans=tuple(plans), solve_time_s=elapsed, gap=out.gap,
+                    backend=out.backend, message=out.message, n_binaries=miqp.n_binary)

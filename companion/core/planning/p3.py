@@ -10,10 +10,15 @@ speed and input bounds.
 Binaries at τ = T−1 carry no cost in eq. mi, so they are left out; binaries
 whose polytope is out of reach of the agent at that step are fixed (see
 `disjunctions`). Neither changes the optimum.
+
+Two generic forms of the same problem: the big-M MIQP (`build_p3`, for SCIP and Gurobi)
+and the disjunctive QP in the controls (`p3_disjunctive`, for the structured `bnb`), whose
+choices are the same conditions: detection at τ ≤ T−2 "in" (cost −w1, the 12 rows
+D(x̂ − p) ≤ C − ε) or "out"; interference with peer i "pay" (w2) or "outside through face
+l" (K_l (q − p) ≥ KC_l + ε); obstacle ψ "outside through face l" (A_l p ≥ B_l + ε).
 """
 from __future__ import annotations
 
-import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 
@@ -22,12 +27,17 @@ from numpy.typing import NDArray
 
 from companion.core.geometry import Cuboid, circumscribing_dodecahedron_halfspaces, dodecahedron_halfspaces
 from companion.core.models import PointMassModel
-from companion.core.planning.backends import DEFAULT_BACKEND, get_backend
-from companion.core.planning.disjunctions import DEFAULT_MARGIN_M, Affine3, penalise_inside, reward_inside
-from companion.core.planning.miqp import MIQP, MIQPBuilder
-from companion.core.planning.result import PlanResult
-from companion.core.planning.trajectory import InfeasibleBounds, TrajectoryVars, add_trajectory
 from companion.core.planning import verify
+from companion.core.planning.backends import DEFAULT_BACKEND
+from companion.core.planning.condensed import box_ranges, obstacle_disjunctions, position_maps, speed_rows
+from companion.core.planning.dispatch import solve
+from companion.core.planning.disjunctions import (
+    DEFAULT_MARGIN_M, Affine3, penalise_inside, reachable_position_box, reward_inside,
+)
+from companion.core.planning.disjunctive import ClaimKey, Disjunction, DisjunctiveQP, Option
+from companion.core.planning.miqp import MIQP, MIQPBuilder, MIQPLayout
+from companion.core.planning.result import PlanResult
+from companion.core.planning.trajectory import TrajectoryVars, add_trajectory
 
 Array = NDArray[np.float64]
 
@@ -87,6 +97,40 @@ class P3Problem:
             return circumscribing_dodecahedron_halfspaces(self.radius)
         return dodecahedron_halfspaces(self.radius)
 
+    @property
+    def initial_state(self) -> Array:
+        return np.asarray(self.agent_state, float)
+
+    def obstacle_halfspaces(self) -> list[tuple[Array, Array]]:
+        return [o.halfspaces() for o in self.obstacles]
+
+    def miqp_form(self) -> tuple[MIQP, MIQPLayout]:
+        miqp, layout = build_p3(self)
+        claims: dict[tuple[str, int, int | None], tuple[int, float]] = {
+            ClaimKey("detection", tau, None): (i, -self.weights.w1) for tau, i in layout.detection.items()}
+        claims.update({ClaimKey("interference", tau, pid): (i, self.weights.w2)
+                       for (tau, pid), i in layout.interference.items()})
+        return miqp, MIQPLayout(layout.traj.states, layout.traj.controls, claims)
+
+    def disjunctive_form(self) -> DisjunctiveQP:
+        return p3_disjunctive(self)
+
+    def check(self, positions: Array, controls: Array, claims: Mapping[ClaimKey, float],
+              objective: float | None) -> list[str]:
+        """Obstacles at every step; claimed detections are real and unpaid interference is clear (to
+        margin/2); the objective is what the plan and its claims score (eq. mi)."""
+        peers = {pid: np.asarray(p, float) for pid, p in self.peer_plans.items()}
+        score = self.weights.w3 * float(np.sum((positions[-1] - self.goal) ** 2)) + \
+            float(sum(c for c in claims.values() if np.isfinite(c)))
+        return (verify.check_outside(self.obstacle_halfspaces(), positions, self.margin)
+                + verify.check_claims(positions, claims, self.margin, detection=self.detection_polytope(),
+                                      target=np.asarray(self.target_prediction, float),
+                                      keepout=self.keepout_polytope(), peers=peers)
+                + verify.check_objective(objective, score))
+
+    def events(self, positions: Array) -> tuple[NDArray[np.int_], NDArray[np.int_]]:
+        return count_events(self, positions)
+
 
 def _check_array(name: str, a: Array, shape: tuple[int, ...]) -> None:
     arr = np.asarray(a, dtype=float)
@@ -131,8 +175,7 @@ def build_p3(problem: P3Problem) -> tuple[MIQP, P3Layout]:
                     interference[(tau, pid)] = kt
                     b.add_linear_cost(kt, w.w2)
     for tau in range(T):
-        for o, obstacle in enumerate(problem.obstacles):
-            A, B = obstacle.halfspaces()
+        for o, (A, B) in enumerate(problem.obstacle_halfspaces()):
             penalise_inside(b, f"obs{tau}.{o}", traj.position(tau), A, B, problem.margin, hard=True)
     if w.w3 > 0:
         b.add_squared_distance_cost(traj.states[T - 1, 0:3], problem.goal, w.w3)
@@ -150,38 +193,65 @@ def count_events(problem: P3Problem, positions: Array) -> tuple[NDArray[np.int_]
     return det, inter
 
 
+def p3_disjunctive(problem: P3Problem) -> DisjunctiveQP:
+    """P3 as a disjunctive QP in the controls (see the module docstring)."""
+    T, w, eps = problem.horizon, problem.weights, problem.margin
+    s0 = np.asarray(problem.agent_state, float)
+    m = problem.model
+    a, G, c, V = position_maps(m, s0, T)
+    n = 3 * T
+    p_lo, p_hi, _, _ = reachable_position_box(s0, T, m.dt, m.phi, m.gamma, problem.v_max, problem.u_max)
+    H = np.zeros((n, n))
+    f = np.zeros(n)
+    r = 0.0
+    if w.w3 > 0:
+        GT = G[T - 1]
+        d0 = a[T - 1] - np.asarray(problem.goal, float)
+        H = 2.0 * w.w3 * GT.T @ GT
+        f = 2.0 * w.w3 * GT.T @ d0
+        r = w.w3 * float(d0 @ d0)
+    A0, lo0, hi0 = speed_rows(c, V, problem.v_max)
+    empty = (np.zeros((0, n)), np.zeros(0))
+    disj: list[Disjunction] = []
+    D, C = problem.detection_polytope()
+    K, KC = problem.keepout_polytope()
+    peers = sorted(problem.peer_plans)
+    for tau in range(T - 1):
+        Gk, ak = G[tau], a[tau]
+        if w.w1 > 0:
+            # in: D (x̂ − p) ≤ C − ε  ⇔  −D G U ≤ C − ε − D x̂ + D a
+            xh = np.asarray(problem.target_prediction[tau], float)
+            need = C - eps - D @ xh  # −D p ≤ need
+            lo, _ = box_ranges(-D, p_lo[tau], p_hi[tau])
+            if np.all(lo <= need):
+                disj.append(Disjunction("detection", tau, f"det{tau}",
+                                        (Option(-w.w1, -D @ Gk, need + D @ ak), Option(0.0, *empty))))
+        if w.w2 > 0 and peers:
+            KG = K @ Gk
+            Ka = K @ ak
+            lo, hi = box_ranges(K, p_lo[tau], p_hi[tau])
+            for pid in peers:
+                q = np.asarray(problem.peer_plans[pid][tau], float)
+                # face l separates: K_l (q − p) ≥ KC_l + ε  ⇔  K_l p ≤ K_l q − KC_l − ε
+                need = K @ q - KC - eps
+                if np.any(hi <= need):
+                    continue  # some face separates every reachable position
+                can = np.nonzero(lo <= need)[0]
+                opts = [Option(w.w2, *empty)] + [Option(0.0, KG[l:l + 1], need[l:l + 1] - Ka[l:l + 1]) for l in can]
+                disj.append(Disjunction("interference", tau, f"int{tau}.{pid}", tuple(opts), peer=pid))
+    disj += obstacle_disjunctions(problem.obstacle_halfspaces(), a, G, p_lo, p_hi, eps)
+    u = np.full(n, problem.u_max)
+    return DisjunctiveQP(H, f, r, -u, u, A0, lo0, hi0, tuple(disj))
+
+
 def solve_p3(
     problem: P3Problem, backend: str = DEFAULT_BACKEND, time_limit: float | None = None, mip_gap: float = 1e-9,
     warm_start: NDArray[np.float64] | None = None, qp_limit: int | None = None,
 ) -> PlanResult:
-    """Build, solve and verify P3. A plan that fails verification comes back as status "error".
+    """Solve and verify P3 (`dispatch.solve`). A plan that fails verification comes back as status "error".
 
-    A backend marked `structured` (the branch-and-bound "bnb") solves P3 from its
-    structure rather than from the generic MIQP; it takes `warm_start` controls (T, 3)
-    as a first incumbent and `qp_limit`, a deterministic budget of node QPs (other backends ignore both).
+    `warm_start` controls (T, 3) are a first incumbent and `qp_limit` a deterministic budget of node
+    QPs, for the disjunctive backend ("bnb"); the MIQP backends take `mip_gap` and ignore both.
     """
-    if getattr(get_backend(backend), "structured", False):
-        from companion.core.planning.p3_structured import solve_p3_bnb
-
-        return solve_p3_bnb(problem, time_limit=time_limit, warm_start=warm_start, qp_limit=qp_limit)
-    t0 = time.perf_counter()
-    try:
-        miqp, layout = build_p3(problem)
-    except InfeasibleBounds as exc:
-        return PlanResult("infeasible", None, None, None, None, None, None, time.perf_counter() - t0, None, backend, str(exc))
-    out = get_backend(backend).solve(miqp, time_limit=time_limit, mip_gap=mip_gap)
-    elapsed = time.perf_counter() - t0
-    if out.x is None:
-        return PlanResult(out.status, None, None, None, None, None, None, elapsed, out.gap, out.backend, out.message, miqp.n_binary)
-    positions, velocities, controls = layout.traj.decode(out.x)
-    problems = verify.check_trajectory(
-        problem.model, problem.agent_state, positions, velocities, controls, problem.v_max, problem.u_max,
-        problem.obstacles, problem.margin,
-    )
-    problems += verify.check_indicators(problem, layout, out.x, positions)
-    if problems:
-        return PlanResult("error", out.objective, None, None, None, None, None, elapsed, out.gap, out.backend,
-                          "plan failed verification: " + "; ".join(problems), miqp.n_binary)
-    det, inter = count_events(problem, positions)
-    return PlanResult(out.status, out.objective, positions, velocities, controls, det, inter, elapsed, out.gap,
-                      out.backend, out.message, miqp.n_binary)
+    return solve(problem, backend=backend, time_limit=time_limit, mip_gap=mip_gap, warm_start=warm_start,
+                 qp_limit=qp_limit)

@@ -1,45 +1,43 @@
-"""Independent checks of a plan before anyone may fly it.
+"""Independent checks of a plan before anyone may fly it, over plain arrays.
 
-A solver's status is never trusted alone: each plan is re-simulated through
-the dynamics, checked against every bound and obstacle, and the solver's
-indicator binaries are checked against the geometry they claim.
+A solver's status is never trusted alone: each plan is re-simulated through the
+dynamics, checked against every bound and polytope, and the solver's claims
+(detections it is rewarded for, interference it does not pay for, its objective)
+are checked against the geometry of the plan. Every function returns a list of
+problems, empty when the plan passes.
 """
 from __future__ import annotations
 
-from collections.abc import Sequence
-from typing import TYPE_CHECKING
+from collections.abc import Mapping, Sequence
 
 import numpy as np
 from numpy.typing import NDArray
 
-from companion.core.geometry import Cuboid, max_violation
-from companion.core.models import PointMassModel
-
-if TYPE_CHECKING:
-    from companion.core.planning.p3 import P3Layout, P3Problem
+from companion.core.geometry import max_violation
 
 Array = NDArray[np.float64]
+Halfspaces = tuple[Array, Array]
 
 ABS_TOL = 1e-5  # metres, m/s, N: far below the 1 mm strict-inequality margin
 
 
-def check_trajectory(
-    model: PointMassModel,
-    s0: Array,
-    positions: Array,
-    velocities: Array,
-    controls: Array,
-    v_max: float,
-    u_max: float,
-    obstacles: Sequence[Cuboid],
-    margin: float,
-) -> list[str]:
-    """Dynamics, elementwise bounds, and no obstacle penetration at any step."""
-    problems: list[str] = []
-    arrays = (positions, velocities, controls)
-    if not all(np.all(np.isfinite(a)) for a in arrays):
+def rollout(Phi: Array, Gamma: Array, s0: Array, controls: Array) -> Array:
+    """States s_{t+1..t+T} of s_{k+1} = Φ s_k + Γ u_k (eqs. P1_1, P3_1)."""
+    out = np.empty((controls.shape[0], s0.size))
+    s = np.asarray(s0, float)
+    for k, u in enumerate(controls):
+        s = Phi @ s + Gamma @ u
+        out[k] = s
+    return out
+
+
+def check_trajectory(Phi: Array, Gamma: Array, s0: Array, positions: Array, velocities: Array, controls: Array,
+                     v_max: float, u_max: float) -> list[str]:
+    """Finite values, the dynamics, and the elementwise speed and input bounds (eqs. P3_9–P3_11)."""
+    if not all(np.all(np.isfinite(a)) for a in (positions, velocities, controls)):
         return ["non-finite values in plan"]
-    sim = model.rollout(s0, controls)
+    problems: list[str] = []
+    sim = rollout(Phi, Gamma, s0, controls)
     scale = 1.0 + float(np.abs(sim).max())
     err = max(np.abs(sim[:, 0:3] - positions).max(), np.abs(sim[:, 3:6] - velocities).max())
     if err > ABS_TOL * scale:
@@ -48,24 +46,42 @@ def check_trajectory(
         problems.append(f"speed {np.abs(velocities).max():.6g} exceeds v_max {v_max}")
     if np.abs(controls).max() > u_max + ABS_TOL:
         problems.append(f"input {np.abs(controls).max():.6g} exceeds u_max {u_max}")
-    for o, obstacle in enumerate(obstacles):
-        A, B = obstacle.halfspaces()
-        depth = max_violation(A, B, positions)
-        bad = np.nonzero(depth < margin / 2)[0]
+    return problems
+
+
+def check_outside(obstacles: Sequence[Halfspaces], positions: Array, margin: float) -> list[str]:
+    """No position inside any obstacle (by at least margin/2: the solver keeps ε, eqs. P3_6–P3_7)."""
+    problems = []
+    for o, (A, B) in enumerate(obstacles):
+        bad = np.nonzero(np.atleast_1d(max_violation(A, B, positions)) < margin / 2)[0]
         if bad.size:
             problems.append(f"obstacle {o} entered at steps {(bad + 1).tolist()}")
     return problems
 
 
-def check_indicators(problem: "P3Problem", layout: "P3Layout", x: Array, positions: Array) -> list[str]:
-    """b̃ = 1 must mean the target is inside D; κ̃ = 0 must mean the peer is outside."""
+def check_claims(positions: Array, claims: Mapping[tuple[str, int, int | None], float], margin: float,
+                 detection: Halfspaces | None = None, target: Array | None = None,
+                 keepout: Halfspaces | None = None, peers: Mapping[int, Array] | None = None) -> list[str]:
+    """A rewarded detection (cost < 0) must have the target `target[τ]` inside `detection` around
+    the plan; an unpaid interference (cost 0) must have peer `peers[id][τ]` outside `keepout`.
+    Both to margin/2. A claim whose choice held nowhere (cost NaN) is a problem too."""
     problems: list[str] = []
-    D, C = problem.detection_polytope()
-    K, KC = problem.keepout_polytope()
-    for tau, i in layout.detection.items():
-        if x[i] > 0.5 and max_violation(D, C, problem.target_prediction[tau], positions[tau]) > -problem.margin / 2:
-            problems.append(f"detection claimed at step {tau + 1} but target not inside")
-    for (tau, pid), i in layout.interference.items():
-        if x[i] < 0.5 and max_violation(K, KC, problem.peer_plans[pid][tau], positions[tau]) < problem.margin / 2:
-            problems.append(f"no interference claimed with agent {pid} at step {tau + 1} but it is inside")
+    for (kind, tau, peer), cost in sorted(claims.items(), key=lambda kv: (kv[0][1], kv[0][0], kv[0][2] or 0)):
+        if np.isnan(cost):
+            problems.append(f"{kind} at step {tau + 1}: no option holds at the returned plan")
+        elif kind == "detection" and cost < 0 and detection is not None and target is not None:
+            D, C = detection
+            if float(max_violation(D, C, target[tau], positions[tau])) > -margin / 2:
+                problems.append(f"detection claimed at step {tau + 1} but target not inside")
+        elif kind == "interference" and cost == 0 and keepout is not None and peers is not None and peer is not None:
+            K, KC = keepout
+            if float(max_violation(K, KC, peers[peer][tau], positions[tau])) < margin / 2:
+                problems.append(f"no interference claimed with agent {peer} at step {tau + 1} but it is inside")
     return problems
+
+
+def check_objective(claimed: float | None, score: float) -> list[str]:
+    """The solver's objective is what the plan and its claims score (relative 1e-6)."""
+    if claimed is not None and abs(score - claimed) > 1e-6 * max(1.0, abs(score)):
+        return [f"objective {claimed:.9g} does not match the plan's score {score:.9g}"]
+    return []

@@ -1,15 +1,10 @@
-"""Structured exact solver for P3: best-first branch-and-bound over the per-step disjunctions.
+"""Exact best-first branch-and-bound over a disjunctive QP (`disjunctive.DisjunctiveQP`).
 
-P3 (eqs. mi, P3_1–P3_11) is a convex QP in the agent's 3T controls U plus a
-few disjunctions, each a choice among options with a cost and a set of rows
-on one position p_{τ+1} = a_τ + G_τ U (condensed dynamics):
-- detection at τ ≤ T−2: "in" (cost −w1, the 12 rows D(x̂ − p) ≤ C − ε) or "out" (0);
-- interference with peer i at τ ≤ T−2: "pay" (cost w2) or "outside through face l"
-  (0, the row K_l (q − p) ≥ KC_l + ε), l = 1..12;
-- obstacle ψ at τ ≤ T−1: "outside through face l" (0, A_l p ≥ B_l + ε), l = 1..6.
-These are exactly the big-M disjunctions of the MIQP (same margins ε), so the
-optimum is the same; options the reachable box rules out are dropped, as
-`disjunctions` fixes their binaries.
+It knows no problem: P1, P2 and P3 reach it as the generic form built by their own modules,
+each a convex QP in the controls U plus disjunctions, each a choice among options with a cost
+and a set of rows A U ≤ b (in P3: detection "in"/"out", interference "pay"/"outside through
+face l", obstacle "outside through face l"). The options are exactly the big-M disjunctions
+of the MIQP form (same margins ε), so the optimum is the same.
 
 A node fixes the options of some disjunctions; its relaxation drops the
 others and credits each its cheapest option, so node value = QP value +
@@ -17,13 +12,13 @@ fixed costs + Σ cheapest costs is a lower bound. At the node's QP solution
 every free disjunction is evaluated at its cheapest option that holds there:
 if all hold at their cheapest, the node is a feasible leaf whose value is
 exact; otherwise the solution still prices a feasible plan (an incumbent)
-unless an obstacle is entered. Nodes are expanded best-first, so the first
-leaf popped is optimal; branching is on the violated disjunction with the
-largest cost (obstacles first), one child per option.
+unless a cost-free disjunction (an obstacle) is violated. Nodes are expanded
+best-first, so the first leaf popped is optimal; branching is on the violated
+disjunction with the largest cost (cost-free ones first), one child per option.
 
-The node QP (3T variables, a few dozen rows) is solved by DAQP's dual
-active-set method; its Hessian (terminal cost only, rank 3) is PSD, which
-DAQP handles with proximal-point iterations, converging to the exact QP
+The node QP (n variables, a few dozen rows) is solved by DAQP's dual
+active-set method; its Hessian may be only PSD (P3: terminal cost, rank 3),
+which DAQP handles with proximal-point iterations, converging to the exact QP
 optimum. Anytime: the best incumbent and the best open bound are kept; on
 the time limit, or on a budget of node QPs (`qp_limit`: the same result on any
 machine and under any load, which a lock-step simulation needs to replay), the
@@ -34,13 +29,13 @@ from __future__ import annotations
 import heapq
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import daqp
 import numpy as np
 from numpy.typing import NDArray
 
-from companion.core.planning.disjunctions import reachable_position_box
+from companion.core.planning.disjunctive import Disjunction, DisjunctiveOutput, DisjunctiveQP
 
 Array = NDArray[np.float64]
 
@@ -48,40 +43,6 @@ _INF = 1e30
 QP_PRIMAL_TOL = 1e-9
 HOLD_TOL = 1e-7  # metres: a row within this of holding at a node solution counts as holding
 _OK_FLAGS = (1, 2, 4)
-
-
-@dataclass(frozen=True)
-class Option:
-    cost: float
-    A: Array  # (m, n) rows A U ≤ b
-    b: Array  # (m,)
-
-
-@dataclass(frozen=True)
-class Disjunction:
-    kind: str  # "detection" | "interference" | "obstacle"
-    step: int  # τ: the row is on p_{t+τ+1}
-    label: str
-    options: tuple[Option, ...]
-
-    @property
-    def cheapest(self) -> float:
-        return min((o.cost for o in self.options), default=np.inf)
-
-
-@dataclass(frozen=True)
-class DisjunctiveQP:
-    """min ½UᵀHU + fᵀU + r + Σ chosen option costs, |U| ≤ u_max, lo ≤ A0 U ≤ hi, one option per disjunction."""
-
-    H: Array
-    f: Array
-    r: float
-    u_lb: Array
-    u_ub: Array
-    A0: Array
-    lo0: Array
-    hi0: Array
-    disjunctions: tuple[Disjunction, ...]
 
 
 @dataclass
@@ -124,8 +85,9 @@ class _QP:
                     self.rows_of[(i, k)] = np.arange(at, at + o.b.size, dtype=np.intp)
                     at += o.b.size
         self.R = np.ascontiguousarray(np.vstack(blocks)) if at else np.zeros((0, self.n))
-        self.hi = np.concatenate(ub) if ub else np.zeros(0)
-        self.lo = np.concatenate(lb) if lb else np.zeros(0)
+        self.hi = np.minimum(np.concatenate(ub), _INF) if ub else np.zeros(0)
+        self.lo = np.maximum(np.concatenate(lb), -_INF) if lb else np.zeros(0)
+        self.u_ub, self.u_lb = np.minimum(dq.u_ub, _INF), np.maximum(dq.u_lb, -_INF)
         self.base = np.arange(m0, dtype=np.intp)
 
     def solve(self, keys: tuple[tuple[int, int], ...]) -> tuple[Array, float] | None:
@@ -133,8 +95,8 @@ class _QP:
         dq = self.dq
         idx = np.concatenate([self.base] + [self.rows_of[k] for k in keys]) if keys else self.base
         A, hi, lo = self.R[idx], self.hi[idx], self.lo[idx]
-        bu = np.concatenate([dq.u_ub, hi])
-        bl = np.concatenate([dq.u_lb, lo])
+        bu = np.concatenate([self.u_ub, hi])
+        bl = np.concatenate([self.u_lb, lo])
         self.calls += 1
         U, _, flag, _ = daqp.solve(dq.H, dq.f, A, bu, bl, np.zeros(bu.size, dtype=np.int32),
                                    primal_tol=QP_PRIMAL_TOL, iter_limit=100000)
@@ -151,6 +113,13 @@ def _realised(d: Disjunction, U: Array) -> tuple[float, int]:
         if o.cost < best and (o.b.size == 0 or np.all(o.A @ U <= o.b + HOLD_TOL)):
             best, arg = o.cost, k
     return best, arg
+
+
+def _rank(d: Disjunction) -> float:
+    costs = [o.cost for o in d.options]
+    if all(c == 0.0 for c in costs):
+        return 0.0
+    return 1.0 if min(costs) < 0.0 else 2.0
 
 
 class _Pricer:
@@ -175,12 +144,11 @@ class _Pricer:
         self.empty = empty
         self.cheapest = np.array([d.cheapest for d in D])
         self.step = np.array([d.step for d in D], dtype=float)
-        # Branching priority among violated disjunctions with equal excess: obstacles, then
-        # detection (both its children move the bound: +w1, or the QP with the target in
-        # range), then interference (its 12 face children often leave the bound where it is),
-        # earlier steps first.
-        rank = {"obstacle": 0.0, "detection": 1.0, "interference": 2.0}
-        self.priority = np.array([rank.get(d.kind, 3.0) * 1e3 + d.step for d in D], dtype=float)
+        # Branching priority among violated disjunctions with equal excess: hard ones (every option
+        # costs 0: obstacles), then rewards (P3 detection: both children move the bound, +w1 or
+        # the QP with the target in range), then penalties (interference: its 12 face children
+        # often leave the bound where it is), earlier steps first.
+        self.priority = np.array([_rank(d) * 1e3 + d.step for d in D], dtype=float)
 
     def realised(self, U: Array) -> Array:
         real = self.empty.copy()
@@ -220,7 +188,8 @@ def _search(
     D = dq.disjunctions
     pricer = _Pricer(D, dq.f.size)
     if not np.all(np.isfinite(pricer.cheapest)):
-        return BnbResult("infeasible", None, None, None, 0, 0, "an obstacle cannot be avoided at some step")
+        bad = D[int(np.argmin(np.isfinite(pricer.cheapest)))]
+        return BnbResult("infeasible", None, None, None, 0, 0, f"{bad.label}: no option can hold")
     root = qp.solve(())
     if root is None:
         return BnbResult("infeasible", None, None, None, 1, qp.calls, "root QP infeasible")
@@ -318,7 +287,7 @@ def _search(
             for child in branch(node, worst, cut):
                 heapq.heappush(heap, child)
     if timed_out and best_U is None:
-        # Anytime without an incumbent (an obstacle unresolved): dive greedily from the best open node.
+        # Anytime without an incumbent (a hard disjunction unresolved): dive greedily from the best open node.
         node = heap[0]
         while True:
             if not node.evaluated and not evaluate(node):
@@ -373,12 +342,12 @@ def _probe(dq: DisjunctiveQP, incumbent: float, abs_tol: float, qp_limit: int | 
                 bound = np.inf if sol is None else bound + sol[1]
             if o.b.size == 0 or bound < cut:
                 keep.append(o)
-        out.append(Disjunction(d.kind, d.step, d.label, tuple(keep)))
+        out.append(replace(d, options=tuple(keep)))
     return DisjunctiveQP(dq.H, dq.f, dq.r, dq.u_lb, dq.u_ub, dq.A0, dq.lo0, dq.hi0, tuple(out)), qp.calls
 
 
 def _incumbent_from_hint(dq: DisjunctiveQP, hint: Array | None) -> tuple[float, Array] | None:
-    """(value, U) of a hint that keeps |U| ≤ u_max, the speed rows and one option of every obstacle; else None."""
+    """(value, U) of a hint that keeps |U| ≤ u_max, the speed rows and one option of every hard disjunction; else None."""
     if hint is None:
         return None
     U = np.asarray(hint, float).reshape(-1)
@@ -412,7 +381,7 @@ def branch_and_bound(
     Choices and objective always refer to `dq` itself.
 
     `hint` (controls U, e.g. the previous plan shifted one step) that meets every bound and
-    obstacle is priced and starts the search as its incumbent: it only prunes, so the result is
+    hard disjunction is priced and starts the search as its incumbent: it only prunes, so the result is
     still optimal (to `abs_tol`), and among exactly tied optima the hint is kept.
 
     `qp_limit` bounds the node QPs of the whole solve (search, probing and restart), a
@@ -427,7 +396,7 @@ def branch_and_bound(
     def left(used: int) -> int | None:
         return None if qp_limit is None else max(qp_limit - used, 0)
 
-    if first.U is None:  # no incumbent to probe against (obstacles unresolved): keep searching
+    if first.U is None:  # no incumbent to probe against (hard disjunctions unresolved): keep searching
         return _search(dq, None if time_limit is None else max(time_limit - (clock() - t0), 0.0), clock, abs_tol,
                        qp_limit=left(first.qps))
     reduced, probe_qps = _probe(dq, float(first.objective), abs_tol, qp_limit=left(first.qps))
@@ -446,131 +415,16 @@ def branch_and_bound(
                      f"{first.nodes}+{second.nodes} nodes (probed), {first.qps + probe_qps + second.qps} QPs", choices)
 
 
-# --- P3 in this form -------------------------------------------------------------------------
-
-
-def position_maps(model, s0: Array, horizon: int) -> tuple[Array, Array, Array, Array]:  # type: ignore[no-untyped-def]
-    """p_{k+1} = a_k + G_k U and v_{k+1} = c_k + V_k U for U = [u_0; …; u_{T−1}] (3T).
-
-    Every axis has the same scalar response (eq. PhiGamma): the velocity at step
-    k+1 takes γ φ^{k−j} of u_j (k ≥ j), and p_{k+1} = p_k + Δt v_k.
-    """
-    T, n = horizon, 3 * horizon
-    k = np.arange(T)
-    lag = k[:, None] - k[None, :]
-    vel = np.where(lag >= 0, model.gamma * model.phi ** np.maximum(lag, 0), 0.0)  # (T, T)
-    pos = np.zeros((T, T))
-    pos[1:] = model.dt * np.cumsum(vel[:-1], axis=0)
-    zero = model.rollout(s0, np.zeros((T, 3)))
-    G = np.zeros((T, 3, n))
-    V = np.zeros((T, 3, n))
-    for ax in range(3):
-        G[:, ax, ax::3] = pos
-        V[:, ax, ax::3] = vel
-    return zero[:, 0:3], G, zero[:, 3:6], V
-
-
-def p3_disjunctive(problem) -> DisjunctiveQP:  # type: ignore[no-untyped-def]
-    """P3 (companion.core.planning.p3.P3Problem) as a DisjunctiveQP in the controls."""
-    T, w, eps = problem.horizon, problem.weights, problem.margin
-    s0 = np.asarray(problem.agent_state, float)
-    m = problem.model
-    a, G, c, V = position_maps(m, s0, T)
-    n = 3 * T
-    p_lo, p_hi, _, _ = reachable_position_box(s0, T, m.dt, m.phi, m.gamma, problem.v_max, problem.u_max)
-    H = np.zeros((n, n))
-    f = np.zeros(n)
-    r = 0.0
-    if w.w3 > 0:
-        GT = G[T - 1]
-        d0 = a[T - 1] - np.asarray(problem.goal, float)
-        H = 2.0 * w.w3 * GT.T @ GT
-        f = 2.0 * w.w3 * GT.T @ d0
-        r = w.w3 * float(d0 @ d0)
-    A0, lo0, hi0 = speed_rows(c, V, problem.v_max)
-
-    def box_ranges(N: Array, k: int) -> tuple[Array, Array]:
-        """Range of N p over the reachable box of p_{k+1}, row by row."""
-        Np, Nm = np.maximum(N, 0.0), np.minimum(N, 0.0)
-        return Np @ p_lo[k] + Nm @ p_hi[k], Np @ p_hi[k] + Nm @ p_lo[k]
-
-    empty = (np.zeros((0, n)), np.zeros(0))
-    disj: list[Disjunction] = []
-    D, C = problem.detection_polytope()
-    K, KC = problem.keepout_polytope()
-    peers = sorted(problem.peer_plans)
-    for tau in range(T - 1):
-        Gk, ak = G[tau], a[tau]
-        if w.w1 > 0:
-            # in: D (x̂ − p) ≤ C − ε  ⇔  −D G U ≤ C − ε − D x̂ + D a
-            xh = np.asarray(problem.target_prediction[tau], float)
-            need = C - eps - D @ xh  # −D p ≤ need
-            lo, _ = box_ranges(-D, tau)
-            if np.all(lo <= need):
-                disj.append(Disjunction("detection", tau, f"det{tau}",
-                                        (Option(-w.w1, -D @ Gk, need + D @ ak), Option(0.0, *empty))))
-        if w.w2 > 0 and peers:
-            KG = K @ Gk
-            Ka = K @ ak
-            lo, hi = box_ranges(K, tau)
-            for pid in peers:
-                q = np.asarray(problem.peer_plans[pid][tau], float)
-                # face l separates: K_l (q − p) ≥ KC_l + ε  ⇔  K_l p ≤ K_l q − KC_l − ε
-                need = K @ q - KC - eps
-                if np.any(hi <= need):
-                    continue  # some face separates every reachable position
-                can = np.nonzero(lo <= need)[0]
-                opts = [Option(w.w2, *empty)] + [Option(0.0, KG[l:l + 1], need[l:l + 1] - Ka[l:l + 1]) for l in can]
-                disj.append(Disjunction("interference", tau, f"int{tau}.{pid}", tuple(opts)))
-    disj += obstacle_disjunctions(problem.obstacles, a, G, p_lo, p_hi, eps)
-    u = np.full(n, problem.u_max)
-    return DisjunctiveQP(H, f, r, -u, u, A0, lo0, hi0, tuple(disj))
-
-
-def speed_rows(c: Array, V: Array, v_max: float) -> tuple[Array, Array, Array]:
-    """|v_{k+1}| ≤ v_max (elementwise, eqs. P1_6 / P3_10) as lo ≤ A0 U ≤ hi; rows with no U in them are dropped."""
-    n = V.shape[-1]
-    A0 = V.reshape(-1, n)
-    cc = c.reshape(-1)
-    keep = np.any(A0 != 0.0, axis=1)
-    return np.ascontiguousarray(A0[keep]), (-v_max - cc)[keep], (v_max - cc)[keep]
-
-
-def obstacle_disjunctions(obstacles, a: Array, G: Array, p_lo: Array, p_hi: Array,  # type: ignore[no-untyped-def]
-                          eps: float) -> list[Disjunction]:
-    """Obstacle ψ at every step τ (eqs. P1_2–P1_3, P3_6–P3_7): outside through face l, A_l p ≥ B_l + ε.
-
-    A step whose reachable box some face always separates needs no disjunction; a face that can
-    never separate there is not an option (the MIQP fixes the same binaries).
-    """
-    out: list[Disjunction] = []
-    for tau in range(G.shape[0]):
-        Gk, ak = G[tau], a[tau]
-        for o, obstacle in enumerate(obstacles):
-            A, B = obstacle.halfspaces()
-            # face l: A_l p ≥ B_l + ε  ⇔  −A_l p ≤ −(B_l + ε)
-            need = -(B + eps)
-            N = -A
-            Np, Nm = np.maximum(N, 0.0), np.minimum(N, 0.0)
-            lo, hi = Np @ p_lo[tau] + Nm @ p_hi[tau], Np @ p_hi[tau] + Nm @ p_lo[tau]
-            if np.any(hi <= need):
-                continue
-            AG, Aa = N @ Gk, N @ ak
-            opts = [Option(0.0, AG[l:l + 1], need[l:l + 1] - Aa[l:l + 1]) for l in np.nonzero(lo <= need)[0]]
-            out.append(Disjunction("obstacle", tau, f"obs{tau}.{o}", tuple(opts)))
-    return out
-
-
 class BnbBackend:
-    """Registry entry. P3 goes to `branch_and_bound` through `solve_p3(..., backend="bnb")`, which
-    needs P3's structure; a generic MIQP (P1 with obstacles, P2) has none of it, so it is solved by
-    the exact SCIP backend and the output names it."""
+    """Registry entry for the disjunctive form: exact, and the drones' solver."""
 
     name = "bnb"
-    structured = True
+    form = "disjunctive"
 
-    def solve(self, problem, time_limit: float | None = None, mip_gap: float = 1e-9):  # type: ignore[no-untyped-def]
-        from companion.core.planning.backends.scip import ScipBackend
-
-        out = ScipBackend().solve(problem, time_limit=time_limit, mip_gap=mip_gap)
-        return out
+    def solve(self, problem: DisjunctiveQP, time_limit: float | None = None, hint: Array | None = None,
+              qp_limit: int | None = None) -> DisjunctiveOutput:
+        t0 = time.perf_counter()
+        res = branch_and_bound(problem, time_limit=time_limit, hint=hint, qp_limit=qp_limit)
+        return DisjunctiveOutput(status=res.status, U=res.U, objective=res.objective, bound=res.bound,
+                                 solve_time_s=time.perf_counter() - t0, backend=self.name, message=res.message,
+                                 choices=res.choices, nodes=res.nodes, qps=res.qps)

@@ -40,6 +40,7 @@ def _without_fixed(m: MIQP) -> tuple[MIQP, np.ndarray, np.ndarray]:
 
 class GurobiBackend:
     name = "gurobi"
+    form = "miqp"
 
     def __init__(self) -> None:
         self._env = gp.Env(empty=True)

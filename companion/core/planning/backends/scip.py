@@ -1,4 +1,4 @@
-"""Default backend: SCIP (open source, exact MIQP by spatial branch-and-bound).
+"""SCIP backend (open source, exact MIQP by spatial branch-and-bound): the named cross-check of `bnb`.
 
 SCIP takes only linear objectives, so ½xᵀPx enters through an epigraph
 variable t ≥ ½xᵀPx; the returned objective is recomputed from x, not read
@@ -16,6 +16,7 @@ from companion.core.planning.miqp import MIQP, SolverOutput
 
 class ScipBackend:
     name = "scip"
+    form = "miqp"
 
     def solve(self, problem: MIQP, time_limit: float | None = None, mip_gap: float = 1e-9) -> SolverOutput:
         t0 = time.perf_counter()

@@ -1,0 +1,100 @@
+"""One dispatcher: a single-vehicle problem (P1, P3) to the backend's generic form, the plan back, verified.
+
+A problem supplies its two generic forms and its own checks (`Problem`); a backend solves one
+form (`backends`); this module joins them and never trusts a solver's status alone: the plan is
+re-simulated from the controls, checked against the dynamics and bounds (`verify`) and against
+the problem's own constraints and claims. A failed check is status "error", never a plan.
+"""
+from __future__ import annotations
+
+import time
+from collections.abc import Mapping
+from typing import Protocol
+
+import numpy as np
+from numpy.typing import NDArray
+
+from companion.core.models import PointMassModel
+from companion.core.planning import verify
+from companion.core.planning.backends import DEFAULT_BACKEND, backend_form, get_backend
+from companion.core.planning.disjunctions import reachable_position_box
+from companion.core.planning.disjunctive import ClaimKey, DisjunctiveQP, chosen_costs
+from companion.core.planning.miqp import MIQP, MIQPLayout
+from companion.core.planning.result import PlanResult
+
+Array = NDArray[np.float64]
+
+
+class Problem(Protocol):
+    """What the dispatcher needs of a planning problem (P1Problem and P3Problem have it)."""
+
+    model: PointMassModel
+    horizon: int
+    v_max: float
+    u_max: float
+
+    @property
+    def initial_state(self) -> Array: ...
+
+    def disjunctive_form(self) -> DisjunctiveQP: ...
+
+    def miqp_form(self) -> tuple[MIQP, MIQPLayout]: ...
+
+    def check(self, positions: Array, controls: Array, claims: Mapping[ClaimKey, float],
+              objective: float | None) -> list[str]: ...
+
+    def events(self, positions: Array) -> tuple[NDArray[np.int_], NDArray[np.int_]]: ...
+
+
+def solve(problem: Problem, backend: str = DEFAULT_BACKEND, time_limit: float | None = None,
+          mip_gap: float = 1e-9, warm_start: Array | None = None, qp_limit: int | None = None) -> PlanResult:
+    """Build the form `backend` takes, solve, verify. `warm_start` (controls (T, 3), e.g. the previous
+    plan shifted) and `qp_limit` (a deterministic budget of node QPs) reach the disjunctive backend
+    only; `mip_gap` the MIQP backends only. An unknown backend is a ValueError."""
+    form = backend_form(backend)
+    t0 = time.perf_counter()
+    s0 = np.asarray(problem.initial_state, float)
+    m = problem.model
+    _, _, v_lo, v_hi = reachable_position_box(s0, problem.horizon, m.dt, m.phi, m.gamma, problem.v_max, problem.u_max)
+    if np.any(v_lo > v_hi + 1e-12):
+        return PlanResult.failed("infeasible", f"initial speed {np.abs(s0[3:6]).max():.2f} m/s cannot be brought "
+                                 f"within v_max {problem.v_max}", backend=backend,
+                                 solve_time_s=time.perf_counter() - t0)
+    solver = get_backend(backend)
+    stats: dict[str, int] = {}
+    if form == "disjunctive":
+        dq = problem.disjunctive_form()
+        left = None if time_limit is None else max(time_limit - (time.perf_counter() - t0), 1e-4)
+        out = solver.solve(dq, time_limit=left, hint=warm_start, qp_limit=qp_limit)
+        n_choices = len(dq.disjunctions)
+        if out.U is None:
+            return PlanResult.failed(out.status, out.message, backend=backend, gap=out.gap, n_binaries=n_choices,
+                                     solve_time_s=time.perf_counter() - t0)
+        controls = np.asarray(out.U, float)[: 3 * problem.horizon].reshape(problem.horizon, 3)
+        states = m.rollout(s0, controls)
+        positions, velocities = states[:, 0:3], states[:, 3:6]
+        claims = chosen_costs(dq, out.choices or {})
+        status, objective, gap, message = out.status, out.objective, out.gap, out.message
+        stats = {"nodes": out.nodes, "qps": out.qps}
+    else:
+        miqp, layout = problem.miqp_form()
+        left = None if time_limit is None else max(time_limit - (time.perf_counter() - t0), 1e-3)
+        mout = solver.solve(miqp, time_limit=left, mip_gap=mip_gap)
+        n_choices = miqp.n_binary
+        if mout.x is None:
+            return PlanResult.failed(mout.status, mout.message, backend=backend, gap=mout.gap, n_binaries=n_choices,
+                                     solve_time_s=time.perf_counter() - t0)
+        positions, velocities, controls = layout.decode(mout.x)
+        claims = layout.claimed_costs(mout.x)
+        status, objective, gap, message = mout.status, mout.objective, mout.gap, mout.message
+    problems = verify.check_trajectory(m.Phi, m.Gamma, s0, positions, velocities, controls, problem.v_max,
+                                       problem.u_max)
+    problems += problem.check(positions, controls, claims, objective)
+    elapsed = time.perf_counter() - t0
+    if problems:
+        return PlanResult.failed("error", "plan failed verification: " + "; ".join(problems), backend=backend,
+                                 objective=objective, gap=gap, n_binaries=n_choices, solve_time_s=elapsed)
+    det, inter = problem.events(positions)
+    return PlanResult(status=status, objective=objective, positions=positions, velocities=velocities,
+                      controls=controls, detections=det, interference=inter, solve_time_s=elapsed, gap=gap,
+                      backend=backend, message=message, n_binaries=n_choices, extra=stats)
