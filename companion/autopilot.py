@@ -294,14 +294,6 @@ class AutopilotLink:
         return CommandResult(name, res.accepted, res.reason)
 
 
-def read_signing_key(path: str) -> bytes:
-    """A MAVLink 2 signing key file: 64 hex digits, or raw bytes (the first 32 are the key). Raises OSError."""
-    from pathlib import Path
-
-    key = Path(path).read_bytes().strip()
-    return bytes.fromhex(key.decode()) if len(key) == 64 else key[:32]
-
-
 def _result_name(M: Any, result: int) -> str:
     for k in dir(M):
         if k.startswith("MAV_RESULT_") and getattr(M, k) == result:

@@ -4,33 +4,27 @@ Validated strictly; a bad field is reported by its name (e.g. `weights.w2`).
 """
 from __future__ import annotations
 
-from typing import Annotated
+from typing import Annotated, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic import Field, field_validator, model_validator
 
+from companion import defaults as D
 from companion.core.geometry import Cuboid
 from companion.core.models import PointMassModel
 from companion.core.planning.p3 import P3Problem, Weights
+from companion.strict import NonNeg, Positive, Strict, Vec3, Vec6, format_validation_error
 
-Finite = Annotated[float, Field(allow_inf_nan=False)]
-Positive = Annotated[float, Field(gt=0, allow_inf_nan=False)]
-NonNeg = Annotated[float, Field(ge=0, allow_inf_nan=False)]
-Vec3 = Annotated[list[Finite], Field(min_length=3, max_length=3)]
-Vec6 = Annotated[list[Finite], Field(min_length=6, max_length=6)]
+__all__ = ["WeightsIn", "ObstacleIn", "P3InstanceIn", "problem_to_instance", "format_validation_error"]
 
 
-class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+class WeightsIn(Strict):
+    w1: NonNeg = D.WEIGHT
+    w2: NonNeg = D.WEIGHT
+    w3: NonNeg = D.WEIGHT
 
 
-class WeightsIn(_Strict):
-    w1: NonNeg = 1.0
-    w2: NonNeg = 1.0
-    w3: NonNeg = 1.0
-
-
-class ObstacleIn(_Strict):
+class ObstacleIn(Strict):
     min: Vec3
     max: Vec3
 
@@ -41,21 +35,21 @@ class ObstacleIn(_Strict):
         return self
 
 
-class P3InstanceIn(_Strict):
+class P3InstanceIn(Strict):
     horizon: Annotated[int, Field(ge=1, le=50)]
-    dt: Positive = 1.0
-    eta: Annotated[float, Field(ge=0, lt=1)] = 0.2
-    mass: Positive = 3.25
-    v_max: Positive = 20.0
-    u_max: Positive = 25.0
-    radius: Positive = 20.0
+    dt: Positive = D.DT_S
+    eta: Annotated[float, Field(ge=0, lt=1)] = D.ETA
+    mass: Positive = D.MASS_KG
+    v_max: Positive = D.AGENT_V_MAX_M_S
+    u_max: Positive = D.AGENT_U_MAX_N
+    radius: Positive = D.RADAR_RANGE_M
     weights: WeightsIn = WeightsIn()
     agent_state: Vec6
     goal: Vec3
     target_prediction: list[Vec3]
     peer_plans: dict[str, list[Vec3]] = {}
     obstacles: list[ObstacleIn] = []
-    interference_polytope: str = "inscribed"
+    interference_polytope: Literal["inscribed", "circumscribed"] = "inscribed"
 
     @field_validator("peer_plans")
     @classmethod
@@ -72,8 +66,6 @@ class P3InstanceIn(_Strict):
         for k, plan in self.peer_plans.items():
             if len(plan) != self.horizon:
                 raise ValueError(f"peer_plans.{k} has {len(plan)} rows, horizon is {self.horizon}")
-        if self.interference_polytope not in ("inscribed", "circumscribed"):
-            raise ValueError("interference_polytope must be 'inscribed' or 'circumscribed'")
         return self
 
     def to_problem(self) -> P3Problem:
@@ -105,15 +97,3 @@ def problem_to_instance(problem: P3Problem) -> dict[str, object]:
         "obstacles": [{"min": list(o.min_corner), "max": list(o.max_corner)} for o in problem.obstacles],
         "interference_polytope": problem.interference_polytope,
     }
-
-
-def format_validation_error(exc: Exception) -> str:
-    """'field.path: message' lines from a pydantic ValidationError."""
-    errors = getattr(exc, "errors", None)
-    if errors is None:
-        return str(exc)
-    lines = []
-    for e in errors():
-        loc = ".".join(str(p) for p in e["loc"]) or "(instance)"
-        lines.append(f"{loc}: {e['msg']}")
-    return "; ".join(lines)

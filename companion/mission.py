@@ -2,49 +2,49 @@
 
 The mission file carries what every drone of the team shares: the geodetic
 origin of the ENU mission frame, the geofence and floor, obstacles, the
-target's model and goal, the radar, the planner and the safety timeouts. Its
-tables use the same names as a scenario file, so a scenario (which adds the
-agents' start states, a seed and a duration for simulation) is also a valid
-mission file: the simulation-only keys are listed in SCENARIO_ONLY_KEYS and
-skipped. A misspelt key fails at load and the error names it.
+target's model and goal, the radar, the planner, the airframe's limits and the
+safety timeouts. A scenario (`sim_bridge.scenario.ScenarioIn`) is this model
+plus the simulation keys (seed, duration, agents' start states, `[bridge]`,
+`[sitl]`), so a scenario file is also a mission file: the companion skips the
+simulation-only keys listed in SCENARIO_ONLY_KEYS. Defaults come from
+`companion.defaults`. A misspelt key or value fails at load, the one-line error
+names it (`companion.strict`).
+
+Limits are checked against each other and against the airframe: the planner's
+speed and acceleration bounds within the airframe's, the floor below the
+ceiling, the fence margin smaller than the area, every timeout bounded.
 """
 from __future__ import annotations
 
-import math
-import tomllib
+import logging
+import stat
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import Field, field_validator, model_validator
 
+from companion import defaults as D
 from companion.core.geometry import Cuboid
 from companion.core.models import PointMassModel
 from companion.core.planning.p3 import Weights
 from companion.frames import GeodeticOrigin
-from companion.instances import ObstacleIn, WeightsIn, format_validation_error
+from companion.instances import ObstacleIn, WeightsIn
 from companion.mavlink_url import MavlinkUrlError, parse_mavlink_url
 from companion.pipeline import PlannerSettings, TargetModel
 from companion.safety import FaultAction, SafetyLimits, SafetyTimeouts, keepouts_from_obstacles
+from companion.strict import (
+    ConfigError, Finite, MissionName, NonNeg, PosVec3, PosVec6, Positive, Strict, Vec3, Vec6, load_toml, validate,
+)
 
-Finite = Annotated[float, Field(allow_inf_nan=False)]
-Positive = Annotated[float, Field(gt=0, allow_inf_nan=False)]
-NonNeg = Annotated[float, Field(ge=0, allow_inf_nan=False)]
-Vec3 = Annotated[list[Finite], Field(min_length=3, max_length=3)]
-Vec6 = Annotated[list[Finite], Field(min_length=6, max_length=6)]
-PosVec3 = Annotated[list[Positive], Field(min_length=3, max_length=3)]
-PosVec6 = Annotated[list[Positive], Field(min_length=6, max_length=6)]
+__all__ = ["ConfigError", "Strict", "MissionIn", "AgentConfigIn", "load_mission", "load_agent_config"]
 
-#: top-level scenario keys that only a simulation reads
+#: top-level scenario keys that only a simulation reads (`sim_bridge.scenario.ScenarioIn`)
 SCENARIO_ONLY_KEYS = ("schema_version", "description", "seed", "duration_steps", "agents", "bridge", "sitl")
 
-
-class ConfigError(ValueError):
-    """A configuration file that cannot be used; the message names the file and the key."""
-
-
-class Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
+Backend = Literal["bnb", "scip", "gurobi"]
+log = logging.getLogger(__name__)
+Seconds = Annotated[float, Field(gt=0, le=600, allow_inf_nan=False)]
 
 
 class OriginIn(Strict):
@@ -58,8 +58,8 @@ class OriginIn(Strict):
 class AreaIn(Strict):
     """The surveillance area, which is also the geofence (ENU, m)."""
 
-    min: Vec3 = [0.0, 0.0, 0.0]
-    max: Vec3 = [300.0, 300.0, 100.0]
+    min: Vec3 = list(D.AREA_MIN_M)
+    max: Vec3 = list(D.AREA_MAX_M)
 
     @model_validator(mode="after")
     def _ordered(self) -> "AreaIn":
@@ -68,48 +68,56 @@ class AreaIn(Strict):
         return self
 
 
-class VehicleIn(Strict):
+class PointMassIn(Strict):
     """Point-mass model of eq. PhiGamma with elementwise speed and input bounds."""
 
-    mass_kg: Positive = 3.25
-    eta: Annotated[float, Field(ge=0, lt=1)] = 0.2
+    mass_kg: Positive = D.MASS_KG
+    eta: Annotated[float, Field(ge=0, lt=1)] = D.ETA
     v_max_m_s: Positive
     u_max_n: Positive
 
 
+class AirframeIn(Strict):
+    """What the airframe can do (its autopilot's limits): the planner's bounds must stay within them."""
+
+    v_max_m_s: Annotated[float, Field(gt=0, le=100, allow_inf_nan=False)] = D.AIRFRAME_V_MAX_M_S
+    a_max_m_s2: Annotated[float, Field(gt=0, le=100, allow_inf_nan=False)] = D.AIRFRAME_A_MAX_M_S2
+
+
 class TargetIn(Strict):
     mu0: Vec6  # prior mean of the target state N(μ0, P0)
-    P0_diag: PosVec6 = [2.0, 2.0, 2.0, 0.8, 0.8, 0.8]
+    P0_diag: PosVec6 = list(D.P0_DIAG)
     goal_m: Vec3 | None  # centroid G_o of the goal region; None: unknown (constant-velocity model)
-    goal_size_m: PosVec3 = [20.0, 20.0, 20.0]
-    vehicle: VehicleIn = VehicleIn(v_max_m_s=15.0, u_max_n=10.0)
-    smoothing: NonNeg = 0.01  # λ of eq. mission_objective
-    Q_diag: PosVec6 = [1.0, 1.0, 1.0, 0.5, 0.5, 0.5]
+    goal_size_m: PosVec3 = list(D.GOAL_SIZE_M)
+    vehicle: PointMassIn = PointMassIn(v_max_m_s=D.TARGET_V_MAX_M_S, u_max_n=D.TARGET_U_MAX_N)
+    smoothing: NonNeg = D.SMOOTHING  # λ of eq. mission_objective
+    Q_diag: PosVec6 = list(D.Q_DIAG)
     #: simulation only: auto-land after K consecutive steps jammed; None = off
     failsafe_jammed_steps: Annotated[int, Field(ge=1)] | None = None
 
 
 class RadarIn(Strict):
-    range_m: Positive = 20.0
-    Sigma_diag: Annotated[list[Positive], Field(min_length=3, max_length=3)] = [0.5, math.pi / 50, math.pi / 50]
+    range_m: Positive = D.RADAR_RANGE_M
+    Sigma_diag: PosVec3 = list(D.SIGMA_DIAG)
 
 
 class PlannerIn(Strict):
-    horizon: Annotated[int, Field(ge=2, le=20)] = 5
+    horizon: Annotated[int, Field(ge=2, le=20)] = D.HORIZON
     weights: WeightsIn = WeightsIn()
     agent_goal: Literal["target_prediction", "target_goal"] = "target_prediction"
     interference_polytope: Literal["inscribed", "circumscribed"] = "inscribed"
-    backend: str = "scip"
-    time_limit_s: Positive = 10.0
-    mip_gap: Annotated[float, Field(ge=0, lt=1)] = 1e-4
+    #: "bnb": the drones' exact structured branch-and-bound; "scip", "gurobi": cross-checks
+    backend: Backend = D.BACKEND
+    time_limit_s: Seconds = D.TIME_LIMIT_S
+    mip_gap: Annotated[float, Field(ge=0, lt=1)] = D.MIP_GAP
     # per-solve work budget of the structured P3 ("bnb"), in node QPs; past it the incumbent is flown.
     # Deterministic (a time limit is not: lock-step replays need the same plans under any load) and the
     # same in the companion and the in-process experiment. 0: no budget (exact, to time_limit_s).
-    qp_limit: Annotated[int, Field(ge=0, le=10_000_000)] = 60
+    qp_limit: Annotated[int, Field(ge=0, le=10_000_000)] = D.QP_LIMIT
 
 
 class EstimationIn(Strict):
-    particles: Annotated[int, Field(ge=10, le=200_000)] = 1500
+    particles: Annotated[int, Field(ge=10, le=200_000)] = D.PARTICLES
     target_model: Literal["p1", "zero_input"] = "p1"
 
 
@@ -117,30 +125,38 @@ class SafetyIn(Strict):
     min_altitude_m: NonNeg = 5.0
     takeoff_altitude_m: Positive = 30.0
     fence_margin_m: NonNeg = 2.0
-    obstacle_keepout_m: NonNeg = 2.0
-    lookahead_s: Positive = 2.0
-    estimate_max_age_s: Positive = 3.0
-    plan_max_age_s: Positive = 2.5
-    peer_link_timeout_s: Positive = 5.0
-    heartbeat_timeout_s: Positive = 3.0
-    hold_timeout_s: Positive = 15.0
+    obstacle_keepout_m: Annotated[float, Field(ge=0, le=100, allow_inf_nan=False)] = 2.0
+    lookahead_s: Annotated[float, Field(gt=0, le=30, allow_inf_nan=False)] = 2.0
+    estimate_max_age_s: Annotated[float, Field(gt=0, le=60, allow_inf_nan=False)] = 3.0
+    plan_max_age_s: Annotated[float, Field(gt=0, le=60, allow_inf_nan=False)] = 2.5
+    peer_link_timeout_s: Annotated[float, Field(gt=0, le=60, allow_inf_nan=False)] = 5.0
+    heartbeat_timeout_s: Annotated[float, Field(gt=0, le=30, allow_inf_nan=False)] = 3.0
+    hold_timeout_s: Annotated[float, Field(gt=0, le=600, allow_inf_nan=False)] = 15.0
     fault_action: Literal["hold", "return", "land"] = "return"
 
 
 class MissionIn(Strict):
-    mission: Annotated[str, Field(pattern=r"^[A-Za-z0-9_\-]+$", min_length=1, max_length=64)]
-    dt_s: Positive = 1.0
+    mission: MissionName
+    dt_s: Annotated[float, Field(gt=0, le=60, allow_inf_nan=False)] = D.DT_S
     #: mission time at which the target prior N(μ0, P0) holds and tracking starts; before it the team holds
     start_s: NonNeg = 0.0
-    origin: OriginIn = OriginIn(lat_deg=35.1456, lon_deg=33.4105, alt_m=150.0)
+    origin: OriginIn = OriginIn(lat_deg=D.ORIGIN[0], lon_deg=D.ORIGIN[1], alt_m=D.ORIGIN[2])
     area: AreaIn = AreaIn()
-    agent_vehicle: VehicleIn = VehicleIn(v_max_m_s=20.0, u_max_n=25.0)
+    agent_vehicle: PointMassIn = PointMassIn(v_max_m_s=D.AGENT_V_MAX_M_S, u_max_n=D.AGENT_U_MAX_N)
+    airframe: AirframeIn = AirframeIn()
     target: TargetIn
     radar: RadarIn = RadarIn()
     planner: PlannerIn = PlannerIn()
     estimation: EstimationIn = EstimationIn()
     obstacles: list[ObstacleIn] = []
     safety: SafetyIn = SafetyIn()
+
+    @model_validator(mode="after")
+    def _limits(self) -> "MissionIn":
+        errors = mission_limit_errors(self)
+        if errors:
+            raise ValueError("; ".join(errors))
+        return self
 
     # -- typed views for the core ------------------------------------------------------
     def agent_model(self) -> PointMassModel:
@@ -150,6 +166,10 @@ class MissionIn(Strict):
     def target_model(self) -> PointMassModel:
         v = self.target.vehicle
         return PointMassModel(self.dt_s, v.eta, v.mass_kg)
+
+    def weights(self) -> Weights:
+        w = self.planner.weights
+        return Weights(w.w1, w.w2, w.w3)
 
     def obstacle_cuboids(self) -> list[Cuboid]:
         return [Cuboid(tuple(o.min), tuple(o.max)) for o in self.obstacles]  # type: ignore[arg-type]
@@ -164,9 +184,9 @@ class MissionIn(Strict):
                            self.obstacle_cuboids())
 
     def planner_settings(self) -> PlannerSettings:
-        p, w = self.planner, self.planner.weights
+        p = self.planner
         return PlannerSettings(self.agent_model(), p.horizon, self.agent_vehicle.v_max_m_s, self.agent_vehicle.u_max_n,
-                               self.radar.range_m, Weights(w.w1, w.w2, w.w3), p.agent_goal, p.interference_polytope,
+                               self.radar.range_m, self.weights(), p.agent_goal, p.interference_polytope,
                                p.backend, p.mip_gap, self.obstacle_cuboids(), p.qp_limit)
 
     def safety_limits(self) -> SafetyLimits:
@@ -184,6 +204,35 @@ class MissionIn(Strict):
                               s.hold_timeout_s, FaultAction(s.fault_action))
 
 
+def mission_limit_errors(m: MissionIn) -> list[str]:
+    """Limits checked against each other and against the airframe; each message starts with its key."""
+    out = []
+    av, af, s, a = m.agent_vehicle, m.airframe, m.safety, m.area
+    if av.v_max_m_s > af.v_max_m_s:
+        out.append(f"agent_vehicle.v_max_m_s: {av.v_max_m_s} m/s exceeds the airframe's airframe.v_max_m_s "
+                   f"{af.v_max_m_s} m/s")
+    if av.u_max_n / av.mass_kg > af.a_max_m_s2 + 1e-9:
+        out.append(f"agent_vehicle.u_max_n: {av.u_max_n} N on {av.mass_kg} kg is {av.u_max_n / av.mass_kg:.2f} m/s², "
+                   f"more than the airframe's airframe.a_max_m_s2 {af.a_max_m_s2} m/s²")
+    extent = [h - l for l, h in zip(a.min, a.max)]
+    if 2 * s.fence_margin_m >= min(extent):
+        out.append(f"safety.fence_margin_m: {s.fence_margin_m} m leaves no room in the area (smallest side "
+                   f"{min(extent)} m)")
+    ceiling = a.max[2] - s.fence_margin_m
+    if not a.min[2] <= s.min_altitude_m < ceiling:
+        out.append(f"safety.min_altitude_m: the floor {s.min_altitude_m} m must lie in [area.min z {a.min[2]}, "
+                   f"ceiling {ceiling} m) (area.max z minus safety.fence_margin_m)")
+    elif not s.min_altitude_m <= s.takeoff_altitude_m <= ceiling:
+        out.append(f"safety.takeoff_altitude_m: {s.takeoff_altitude_m} m must lie between the floor "
+                   f"{s.min_altitude_m} m and the ceiling {ceiling} m")
+    for key in ("estimate_max_age_s", "plan_max_age_s"):
+        if getattr(s, key) < m.dt_s:
+            out.append(f"safety.{key}: {getattr(s, key)} s is shorter than one step (dt_s = {m.dt_s} s)")
+    if s.hold_timeout_s < s.plan_max_age_s:
+        out.append(f"safety.hold_timeout_s: {s.hold_timeout_s} s is shorter than safety.plan_max_age_s")
+    return out
+
+
 class ZenohIn(Strict):
     mode: Literal["peer", "client"] = "peer"
     listen: list[Annotated[str, Field(max_length=200)]] = []
@@ -193,7 +242,12 @@ class ZenohIn(Strict):
 
 
 class AgentConfigIn(Strict):
-    """`config/agents/agentN.toml`: what differs per drone."""
+    """`config/agents/agentN.toml`: what differs per drone.
+
+    Secure unless told otherwise: without ``insecure = true`` the config needs mTLS + ACL on every
+    Zenoh link (``zenoh.tls_dir``, ``tls/`` endpoints) and a MAVLink signing key (``signing_key_file``),
+    and :func:`load_agent_config` refuses to start without them.
+    """
 
     agent_id: Annotated[int, Field(ge=1, le=255)]
     mission_file: str
@@ -205,12 +259,14 @@ class AgentConfigIn(Strict):
     clock: Literal["wall", "sim"] = "sim"
     lockstep: bool = True  # with clock "sim": the bridge waits for our step_done (False: real-time SITL, deadlines)
     signing_key_file: str | None = None
+    #: fly without mTLS/ACL or MAVLink signing (debugging only): said in every log line at start
+    insecure: Annotated[bool, Field(strict=True)] = False
     log_dir: str = "runs/logs"
     setpoint_rate_hz: Annotated[float, Field(ge=20, le=200)] = 20.0
     status_rate_hz: Annotated[float, Field(ge=2, le=50)] = 2.0
-    per_solve_budget_s: Positive = 0.5
-    peer_wait_s: Positive = 2.0  # lock-step: longest wall wait for this step's peer messages
-    fuse_window_s: Positive = 0.3  # real time: peers' estimates are awaited this long after the step starts
+    per_solve_budget_s: Annotated[float, Field(gt=0, le=10, allow_inf_nan=False)] = 0.5
+    peer_wait_s: Annotated[float, Field(gt=0, le=60, allow_inf_nan=False)] = 2.0  # lock-step: longest wall wait for this step's peer messages
+    fuse_window_s: Annotated[float, Field(gt=0, le=10, allow_inf_nan=False)] = 0.3  # real time: peers' estimates are awaited this long after the step starts
     autostart: bool = True  # engage without waiting for an operator command
     seed: Annotated[int, Field(ge=0)] = 0
 
@@ -226,43 +282,71 @@ class AgentConfigIn(Strict):
 
     @property
     def autopilot_url(self) -> str:
-        return self.mavlink_url or f"udpin:127.0.0.1:{14540 + self.agent_id - 1}"
+        return self.mavlink_url or f"udpin:127.0.0.1:{D.MAVLINK_API_PORT_BASE + self.agent_id - 1}"
 
 
-def _load_toml(path: str | Path) -> dict[str, Any]:
-    p = Path(path)
+def security_errors(cfg: AgentConfigIn) -> list[str]:
+    """What a secure config lacks (empty with `insecure = true`); each message starts with its key."""
+    if cfg.insecure:
+        return []
+    out = []
+    if not cfg.zenoh.tls_dir:
+        out.append("zenoh.tls_dir: required (mTLS + ACL on every Zenoh link; `trackjam certs`) unless insecure = true")
+    plain = [e for e in cfg.zenoh.listen + cfg.zenoh.connect if not e.startswith(("tls/", "quic/"))]
+    if plain:
+        out.append(f"zenoh: endpoints {plain} are not tls/ (mTLS required unless insecure = true)")
+    if not cfg.signing_key_file:
+        out.append("signing_key_file: required (MAVLink 2 signing) unless insecure = true")
+    return out
+
+
+def _private_file_error(p: Path) -> str | None:
     try:
-        with p.open("rb") as f:
-            return tomllib.load(f)
+        mode = stat.S_IMODE(p.stat().st_mode)
     except OSError as exc:
-        raise ConfigError(f"{p}: cannot read: {exc.strerror}") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{p}: not valid TOML: {exc}") from None
+        return f"{p}: cannot read: {exc.strerror}"
+    if mode & 0o077:
+        return f"{p} has mode {mode:04o}: group/other may read it (chmod 0400)"
+    return None
 
 
 def load_mission(path: str | Path) -> MissionIn:
-    raw = _load_toml(path)
-    data = {k: v for k, v in raw.items() if k not in SCENARIO_ONLY_KEYS}
-    try:
-        return MissionIn.model_validate(data)
-    except ValidationError as exc:
-        raise ConfigError(f"{path}: {format_validation_error(exc)}") from None
+    raw = load_toml(path)
+    return validate(MissionIn, {k: v for k, v in raw.items() if k not in SCENARIO_ONLY_KEYS}, path)
 
 
-def load_agent_config(path: str | Path) -> tuple[AgentConfigIn, MissionIn]:
-    raw = _load_toml(path)
-    try:
-        cfg = AgentConfigIn.model_validate(raw)
-    except ValidationError as exc:
-        raise ConfigError(f"{path}: {format_validation_error(exc)}") from None
+def load_agent_config(path: str | Path, *, check_key_permissions: bool = True) -> tuple[AgentConfigIn, MissionIn]:
+    """Agent config and its mission file; refuses an insecure config that does not say `insecure = true`.
+
+    Key files (the MAVLink signing key, the agent's TLS private key) must be readable by their owner
+    only (`check_key_permissions`; the preflight `--check` reports it as its own line instead).
+    """
+    from companion.signing import SigningKeyError, load_signing_key
+
+    cfg = validate(AgentConfigIn, load_toml(path), path)
+    errors = security_errors(cfg)
+    if errors:
+        raise ConfigError(f"{path}: " + "; ".join(errors))
     if cfg.signing_key_file:
-        from companion.signing import SigningKeyError, load_signing_key
-
         try:
             load_signing_key(cfg.signing_key_file)
         except SigningKeyError as exc:
             raise ConfigError(f"{path}: signing_key_file: {exc}") from None
+        if check_key_permissions and (why := _private_file_error(Path(cfg.signing_key_file))):
+            raise ConfigError(f"{path}: signing_key_file: {why}")
+    if cfg.zenoh.tls_dir:
+        tls = Path(cfg.zenoh.tls_dir)
+        names = ["ca.pem", f"agent-{cfg.agent_id}.pem", f"agent-{cfg.agent_id}.key"]
+        missing = [n for n in names if not (tls / n).is_file()]
+        if missing:
+            raise ConfigError(f"{path}: zenoh.tls_dir: {tls} lacks {missing} (trackjam certs --team N --out DIR)")
+        if check_key_permissions and (why := _private_file_error(tls / names[2])):
+            raise ConfigError(f"{path}: zenoh.tls_dir: {why}")
     mission_path = Path(cfg.mission_file)
     if not mission_path.is_absolute():
         mission_path = Path(path).parent / mission_path
-    return cfg, load_mission(mission_path)
+    mission = load_mission(mission_path)
+    if cfg.insecure:
+        log.warning("INSECURE: agent %d runs without mTLS/ACL or MAVLink signing (insecure = true in %s)",
+                    cfg.agent_id, path)
+    return cfg, mission

@@ -172,7 +172,8 @@ async def run_checks(cfg: AgentConfigIn, mission: MissionIn, settings: Preflight
     """Open the configured links once, listen for up to `settings.wait_s`, return one Check per line."""
     import zenoh
 
-    from companion.autopilot import AutopilotLink, read_signing_key
+    from companion.autopilot import AutopilotLink
+    from companion.signing import load_signing_key
     from companion.zenoh_io import open_session
 
     loop = asyncio.get_running_loop()
@@ -183,7 +184,7 @@ async def run_checks(cfg: AgentConfigIn, mission: MissionIn, settings: Preflight
     handles: list[Any] = []
     try:
         try:
-            key = read_signing_key(cfg.signing_key_file) if cfg.signing_key_file else None
+            key = load_signing_key(cfg.signing_key_file) if cfg.signing_key_file else None
             link = AutopilotLink(cfg.autopilot_url, mission.geodetic_origin(), time.monotonic,
                                  system_id=cfg.system_id or cfg.agent_id, flavour=cfg.flavour, signing_key=key)
             link.start(loop)

@@ -344,12 +344,10 @@ def _refuse_constant(name: str) -> float:
 
 
 def format_errors(exc: ValidationError) -> str:
-    """'field.path: message' for each error, joined by '; '."""
-    parts = []
-    for e in exc.errors():
-        loc = ".".join(str(p) for p in e["loc"]) or "(message)"
-        parts.append(f"{loc}: {e['msg']}")
-    return "; ".join(parts)
+    """'field.path: message' for each error, joined by '; ' (`companion.strict`, the one formatter)."""
+    from companion.strict import format_validation_error
+
+    return format_validation_error(exc)
 
 
 # ---------------------------------------------------------------- keys

@@ -7,13 +7,12 @@ the web server beyond loopback requires a token (refused at load otherwise).
 from __future__ import annotations
 
 import ipaddress
-import tomllib
 from pathlib import Path
 from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
-from companion.instances import format_validation_error
+from companion.strict import format_validation_error, load_toml
 from companion.mission import ConfigError, MissionIn, load_mission
 
 Endpoint = Annotated[str, Field(min_length=1, max_length=200, pattern=r"^(tcp|udp|tls|quic|unixsock-stream)/.+$")]
@@ -130,25 +129,20 @@ def _resolve(base: Path, p: str) -> Path:
 
 
 def read_signing_key(path: Path) -> bytes:
-    """A 32-byte MAVLink signing key: a file of 64 hex digits, or of 32 raw bytes (as the companion reads it)."""
+    """The emergency links' MAVLink signing key (`companion.signing`, the companion's and bridge's reader)."""
+    from companion.signing import SigningKeyError, load_signing_key
+
     try:
-        raw = path.read_bytes().strip()
-    except OSError as exc:
-        raise ConfigError(f"signing_key_file {path}: cannot read: {exc.strerror}") from None
-    try:
-        key = bytes.fromhex(raw.decode()) if len(raw) == 64 else raw
-    except (UnicodeDecodeError, ValueError):
-        raise ConfigError(f"signing_key_file {path}: 64 hex digits expected") from None
-    if len(key) != 32:
-        raise ConfigError(f"signing_key_file {path}: key must be 32 bytes, got {len(key)}")
-    return key
+        return load_signing_key(path)
+    except SigningKeyError as exc:
+        raise ConfigError(f"signing_key_file: {exc}") from None
 
 
 def parse(data: dict[str, object], path: Path) -> GcsConfig:
     try:
         cfg = GcsConfigIn.model_validate(data)
     except ValidationError as exc:
-        raise ConfigError(f"{path}: {format_validation_error(exc)}") from None
+        raise ConfigError(f"{path}: {format_validation_error(exc, GcsConfigIn)}") from None
     mission = load_mission(_resolve(path, cfg.mission_file)) if cfg.mission_file else None
     if mission is not None and mission.mission != cfg.mission:
         raise ConfigError(f"{path}: mission {cfg.mission!r} differs from {mission.mission!r} in mission_file")
@@ -158,14 +152,7 @@ def parse(data: dict[str, object], path: Path) -> GcsConfig:
 
 def load(path: str | Path) -> GcsConfig:
     p = Path(path)
-    try:
-        with p.open("rb") as f:
-            raw = tomllib.load(f)
-    except OSError as exc:
-        raise ConfigError(f"{p}: cannot read: {exc.strerror}") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{p}: not valid TOML: {exc}") from None
-    return parse(raw, p)
+    return parse(load_toml(p), p)
 
 
 Action = Literal["land", "return"]

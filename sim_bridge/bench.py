@@ -48,7 +48,7 @@ def _free_udp_run(n: int) -> int:
 def bench_scenario(n: int, duration_s: float, planner: str, zenoh_port: int, api_base: int, local_base: int) -> Any:
     from sim_bridge.scenario import parse_scenario
 
-    agents = [{"id": i + 1, "start_enu": [20.0 * (i % 10), 20.0 * (i // 10), 30.0], "flavour": "px4",
+    agents = [{"id": i + 1, "position_m": [20.0 * (i % 10), 20.0 * (i // 10), 30.0], "flavour": "px4",
                "airborne": True} for i in range(n)]
     return parse_scenario({
         "mission": "bench", "dt_s": 1.0, "seed": 1, "duration_steps": int(duration_s),

@@ -25,19 +25,17 @@ from typing import Any
 import numpy as np
 
 from companion import schema
-from companion.core.geometry import Cuboid
-from companion.core.models import PointMassModel
 from companion.frames import GeodeticOrigin, ned_to_enu
 from companion.schema import keys
-from companion.signing import load_signing_key
+from companion.signing import load_signing_key, parse_signing_key
 from sim_bridge.fault_injection import VehicleFaults
 from sim_bridge.mavlink_endpoint import MavlinkEndpoint, Signing
 from sim_bridge.pty_link import PtyLink
 from sim_bridge.tlog import TlogWriter
 from sim_bridge.udp import LinkAddress, UdpLinks
-from sim_bridge.scenario import Scenario
+from sim_bridge.scenario import ScenarioIn
 from sim_bridge.vehicle import Flavour, Geofence, Vehicle, VehicleConfig
-from sim_bridge.world import RadarReading, StepTruth, Target, TargetSpec, jamming_and_interference, plan_control, radar_readings
+from sim_bridge.world import RadarReading, StepTruth, Target, jamming_and_interference, plan_control, radar_readings
 
 log = logging.getLogger(__name__)
 REALTIME_TICK_S = 0.02
@@ -74,21 +72,21 @@ def fence_to_local(min_enu: tuple[float, float, float], max_enu: tuple[float, fl
     return Geofence((lo[1], lo[0], -hi[2]), (hi[1], hi[0], -lo[2]), action)
 
 
-def build_vehicles(sc: Scenario, origin: GeodeticOrigin, signing_time_s: float) -> list[SimVehicle]:
+def build_vehicles(sc: ScenarioIn, origin: GeodeticOrigin, signing_time_s: float) -> list[SimVehicle]:
     out = []
     signing = None
-    if sc.mavlink.signing_key_file:
-        signing = Signing(load_signing_key(sc.mavlink.signing_key_file))
-    elif sc.mavlink.signing_key_hex:
-        signing = Signing(bytes.fromhex(sc.mavlink.signing_key_hex))
-    vc = sc.vehicle
+    mav = sc.bridge.mavlink
+    if mav.signing_key_file:
+        signing = Signing(load_signing_key(mav.signing_key_file))
+    elif mav.signing_key_hex:
+        signing = Signing(parse_signing_key(mav.signing_key_hex))
+    vc, af = sc.bridge.vehicle, sc.airframe
     for agent in sorted(sc.agents, key=lambda a: a.id):
-        start = np.asarray(agent.start_enu, dtype=float)
+        start = np.asarray(agent.position_m, dtype=float)
         home = np.array([start[0], start[1], 0.0]) if agent.airborne else start
-        fence = None if sc.geofence is None else fence_to_local(sc.geofence.min_enu, sc.geofence.max_enu, home,
-                                                                  sc.geofence.action)
-        cfg = VehicleConfig(Flavour(agent.flavour), tau_s=vc.tau_s, a_max_m_s2=vc.a_max_m_s2,
-                            v_max_h_m_s=vc.v_max_h_m_s, offboard_loss_s=vc.offboard_loss_s,
+        fence = fence_to_local(sc.area.min, sc.area.max, home, sc.bridge.geofence_action)
+        cfg = VehicleConfig(Flavour(agent.flavour), tau_s=vc.tau_s, a_max_m_s2=af.a_max_m_s2,
+                            v_max_h_m_s=af.v_max_m_s, offboard_loss_s=vc.offboard_loss_s,
                             guided_timeout_s=vc.guided_timeout_s, link_loss_s=vc.link_loss_s,
                             link_loss_action=vc.link_loss_action, battery_endurance_s=vc.battery_endurance_s,
                             geofence=fence)
@@ -102,13 +100,13 @@ def build_vehicles(sc: Scenario, origin: GeodeticOrigin, signing_time_s: float) 
     return out
 
 
-def _link_names(sc: Scenario) -> tuple[str, ...]:
-    return ("api", "gcs") if sc.mavlink.gcs_port else ("api",)
+def _link_names(sc: ScenarioIn) -> tuple[str, ...]:
+    return ("api", "gcs") if sc.bridge.mavlink.gcs_port else ("api",)
 
 
-def link_addresses(sc: Scenario, agent_id: int) -> list[LinkAddress]:
+def link_addresses(sc: ScenarioIn, agent_id: int) -> list[LinkAddress]:
     """PX4 SITL convention: instance k = agent id − 1 sends its API link to api_port_base + k, GCS to gcs_port."""
-    m = sc.mavlink
+    m = sc.bridge.mavlink
     k = agent_id - 1
     local_port = m.local_api_port_base + k if m.local_api_port_base else 0
     agent = next((a for a in sc.agents if a.id == agent_id), None)
@@ -120,7 +118,7 @@ def link_addresses(sc: Scenario, agent_id: int) -> list[LinkAddress]:
 
 
 class Bridge:
-    def __init__(self, scenario: Scenario, realtime: bool = False, wall: Callable[[], float] = time.monotonic,
+    def __init__(self, scenario: ScenarioIn, realtime: bool = False, wall: Callable[[], float] = time.monotonic,
                  unix_time: Callable[[], float] = time.time, use_zenoh: bool = True,
                  tlog_dir: Path | None = None) -> None:
         self.sc = scenario
@@ -131,14 +129,9 @@ class Bridge:
         self.origin = GeodeticOrigin(scenario.origin.lat_deg, scenario.origin.lon_deg, scenario.origin.alt_m)
         self.vehicles = build_vehicles(scenario, self.origin, unix_time())
         seeds = np.random.SeedSequence(scenario.seed).spawn(1 + len(self.vehicles))
-        t = scenario.target
-        model = PointMassModel(scenario.dt_s, t.eta, t.mass_kg)
-        self.target = Target(TargetSpec(np.array(t.initial_state), np.array(t.goal), np.diag(t.process_noise_diag),
-                                        t.v_max_m_s, t.u_max_n, t.smoothing, t.horizon, model,
-                                        [Cuboid(o.min, o.max) for o in scenario.obstacles], t.failsafe_jammed_s,
-                                        t.solver, t.planner, t.mip_gap), np.random.default_rng(seeds[0]))
+        self.target = Target(scenario.target_spec(), np.random.default_rng(seeds[0]))
         self._radar_rngs = {sv.agent_id: np.random.default_rng(s) for sv, s in zip(self.vehicles, seeds[1:])}
-        self.Sigma = np.diag(scenario.radar.sigma_diag)
+        self.Sigma = np.diag(scenario.radar.Sigma_diag)
         self.step = 0
         self.sim_time = 0.0
         self.stats = BridgeStats()
@@ -165,7 +158,7 @@ class Bridge:
                 self._tlogs.append(tlog)
                 tap = tlog.write_datagram
             if sv.transport == "pty":
-                d = self.sc.mavlink.pty_link_dir
+                d = self.sc.bridge.mavlink.pty_link_dir
                 sv.links = PtyLink(sv.endpoint, self.now, Path(d) / f"agent{sv.agent_id}" if d else None, tap=tap)
             else:
                 sv.links = UdpLinks(sv.endpoint, link_addresses(self.sc, sv.agent_id), self.now, tap=tap)
@@ -190,7 +183,8 @@ class Bridge:
 
         loop = asyncio.get_running_loop()
         m = self.sc.mission
-        self._session = open_session(self.sc.zenoh.listen, self.sc.zenoh.connect, tls_dir=self.sc.zenoh.tls_dir,
+        zen = self.sc.bridge.zenoh
+        self._session = open_session(zen.listen, zen.connect, tls_dir=zen.tls_dir,
                                      tls_name="bridge", mission=m)
         s = self._session
         self._pubs["clock"] = s.declare_publisher(keys.sim_clock(m))
@@ -337,7 +331,7 @@ class Bridge:
 
         The target moves once per step (discrete model), so its position is interpolated between x_k and x_{k+1}.
         """
-        rate = self.sc.radar.rate_hz
+        rate = self.sc.bridge.radar_rate_hz
         if rate is None or self._session is None:
             return
         k = t * rate
@@ -382,9 +376,9 @@ class Bridge:
         return self.stats
 
     async def _wait_for_start(self) -> None:
-        want = self.sc.lockstep.wait_for_companions
-        recorder = self.sc.lockstep.wait_for_recorder and self.use_zenoh
-        deadline = self._wall() + self.sc.lockstep.start_timeout_s
+        want = self.sc.bridge.lockstep.wait_for_companions
+        recorder = self.sc.bridge.lockstep.wait_for_recorder and self.use_zenoh
+        deadline = self._wall() + self.sc.bridge.lockstep.start_timeout_s
         while (len(self._live) < want or (recorder and not self._recorder_alive)) and not self._stop.is_set():
             self._progress.clear()
             try:
@@ -398,7 +392,7 @@ class Bridge:
         return self._stop.is_set() or (duration is not None and self.sim_time >= duration - 1e-9)
 
     async def _run_lockstep(self, duration: float | None) -> None:
-        dt, sub = self.sc.dt_s, self.sc.lockstep.substep_s
+        dt, sub = self.sc.dt_s, self.sc.bridge.lockstep.substep_s
         n_sub = max(1, math.ceil(dt / sub - 1e-9))
         while True:
             truth = self.observe()
@@ -411,13 +405,13 @@ class Bridge:
             control_task = self._plan()
             w_step = self._wall()
             await self._wait_step_done(self.step)
-            if self.sc.lockstep.max_speedup > 0:
-                await asyncio.sleep(max(0.0, w_step + dt / self.sc.lockstep.max_speedup - self._wall()))
+            if self.sc.bridge.lockstep.max_speedup > 0:
+                await asyncio.sleep(max(0.0, w_step + dt / self.sc.bridge.lockstep.max_speedup - self._wall()))
             await _drain_pending_io()
             t0 = self.sim_time
             p0 = self.target.state[:3].copy()
             control = self.target.take_control(await control_task)
-            if t0 + dt > self.sc.target.release_s + 1e-9:  # held until released (SITL warm-up)
+            if t0 + dt > self.sc.start_s + 1e-9:  # held until released (SITL warm-up)
                 self.target.advance(control, bool(truth.jamming))
             p1 = self.target.state[:3].copy()
             for i in range(1, n_sub + 1):
@@ -428,7 +422,7 @@ class Bridge:
             self.sim_time = self.step * dt
 
     async def _wait_step_done(self, step: int) -> None:
-        deadline = self._wall() + self.sc.lockstep.deadline_s
+        deadline = self._wall() + self.sc.bridge.lockstep.deadline_s
         while not self.all_done(step) and not self._stop.is_set():
             self._progress.clear()
             remaining = deadline - self._wall()
@@ -448,7 +442,7 @@ class Bridge:
         truth: StepTruth | None = None
         next_tick = 0.0
         next_step_t = 0.0
-        rate = self.sc.radar.rate_hz
+        rate = self.sc.bridge.radar_rate_hz
         next_radar_t = math.inf if rate is None else 1.0 / rate
         while True:
             now = self.now()
@@ -456,7 +450,7 @@ class Bridge:
             if now + 1e-9 >= next_step_t:
                 if control_task is not None and truth is not None:
                     control = self.target.take_control(await control_task)
-                    if now > self.sc.target.release_s + 1e-9:
+                    if now > self.sc.start_s + 1e-9:
                         self.target.advance(control, bool(truth.jamming))
                     self.step += 1
                 self.sim_time = self.step * dt

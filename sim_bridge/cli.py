@@ -18,43 +18,41 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("scenario", help="scenario TOML file")
     p.add_argument("--realtime", action="store_true", help="run on the wall clock (for stock MAVLink clients)")
     p.add_argument("--duration", type=float, default=None, help="stop after this much simulated time (s)")
-    p.add_argument("--api-port-base", type=int, default=None, help="override mavlink.api_port_base")
-    p.add_argument("--gcs-port", type=int, default=None, help="override mavlink.gcs_port (0: no GCS link)")
-    p.add_argument("--zenoh-listen", action="append", default=None, help="override zenoh.listen (repeatable)")
-    p.add_argument("--zenoh-connect", action="append", default=None, help="override zenoh.connect (repeatable)")
+    p.add_argument("--api-port-base", type=int, default=None, help="override bridge.mavlink.api_port_base")
+    p.add_argument("--gcs-port", type=int, default=None, help="override bridge.mavlink.gcs_port (0: no GCS link)")
+    p.add_argument("--zenoh-listen", action="append", default=None, help="override bridge.zenoh.listen (repeatable)")
+    p.add_argument("--zenoh-connect", action="append", default=None, help="override bridge.zenoh.connect (repeatable)")
     p.add_argument("--no-zenoh", action="store_true", help="MAVLink only (no radar/clock/truth publishing)")
     p.add_argument("--tlog-dir", default=None, help="write each vehicle's MAVLink traffic to DIR/vehicle<id>.tlog")
-    p.add_argument("--wait-for", type=int, default=None, help="override lockstep.wait_for_companions")
+    p.add_argument("--wait-for", type=int, default=None, help="override bridge.lockstep.wait_for_companions")
 
 
 def run(args: argparse.Namespace) -> int:
     from companion.cli.errors import UsageError
+    from companion.strict import load_toml
     from sim_bridge.bridge import Bridge
-    from sim_bridge.scenario import ScenarioError, load_scenario
+    from sim_bridge.scenario import ScenarioError, parse_scenario
 
+    overrides: dict[str, dict[str, object]] = {"mavlink": {}, "zenoh": {}, "lockstep": {}}
+    if args.api_port_base is not None:
+        overrides["mavlink"]["api_port_base"] = args.api_port_base
+    if args.gcs_port is not None:
+        overrides["mavlink"]["gcs_port"] = args.gcs_port
+    if args.zenoh_listen is not None:
+        overrides["zenoh"]["listen"] = list(args.zenoh_listen)
+    if args.zenoh_connect is not None:
+        overrides["zenoh"]["connect"] = list(args.zenoh_connect)
+    if args.wait_for is not None:
+        overrides["lockstep"]["wait_for_companions"] = args.wait_for
     try:
-        sc = load_scenario(args.scenario)
+        raw = load_toml(args.scenario)
+        bridge = raw.setdefault("bridge", {})
+        for table, values in overrides.items():
+            if values and isinstance(bridge, dict):
+                bridge.setdefault(table, {}).update(values)
+        sc = parse_scenario(raw, args.scenario)  # the command line's values are validated like the file's
     except ScenarioError as exc:
         raise UsageError(str(exc)) from None
-    mav = {}
-    if args.api_port_base is not None:
-        mav["api_port_base"] = args.api_port_base
-    if args.gcs_port is not None:
-        mav["gcs_port"] = args.gcs_port
-    zen = {}
-    if args.zenoh_listen is not None:
-        zen["listen"] = tuple(args.zenoh_listen)
-    if args.zenoh_connect is not None:
-        zen["connect"] = tuple(args.zenoh_connect)
-    updates: dict[str, object] = {}
-    if mav:
-        updates["mavlink"] = sc.mavlink.model_copy(update=mav)
-    if zen:
-        updates["zenoh"] = sc.zenoh.model_copy(update=zen)
-    if args.wait_for is not None:
-        updates["lockstep"] = sc.lockstep.model_copy(update={"wait_for_companions": args.wait_for})
-    if updates:
-        sc = sc.model_copy(update=updates)
     return asyncio.run(_main(Bridge(sc, realtime=args.realtime, use_zenoh=not args.no_zenoh,
                                     tlog_dir=Path(args.tlog_dir) if args.tlog_dir else None), args.duration))
 

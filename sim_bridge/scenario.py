@@ -1,129 +1,82 @@
-"""The bridge's scenario file (TOML): validated once at the entry point; a bad value names its key.
+"""The scenario file (TOML): one model, read by `trackjam experiment`, `trackjam sitl` and `trackjam bridge`.
 
-A scenario is a mission file (``companion.mission.MissionIn``: origin, area = geofence,
-target, radar, obstacles, Δt — the same file every companion reads) plus the
-simulation-only keys that the companions skip (``companion.mission.SCENARIO_ONLY_KEYS``):
+A scenario is the companions' mission file (:class:`companion.mission.MissionIn`: origin, area
+= geofence, target, radar, planner, estimation, obstacles, airframe, safety, Δt) plus the
+simulation keys (``companion.mission.SCENARIO_ONLY_KEYS``), which the companions skip:
 
 * ``seed``, ``duration_steps``, ``description``, ``schema_version``
-* ``[[agents]]``: ``id``, ``start_enu``, ``flavour`` (``px4``/``ardupilot``), optional ``airborne``, ``sysid``,
-  ``mavlink`` (``udp``/``pty``)
-* ``[bridge]``: ``geofence_action``, ``radar_rate_hz``, ``target_planner``, ``target_solver`` and the
-  tables ``[bridge.mavlink]``, ``[bridge.zenoh]``, ``[bridge.lockstep]``, ``[bridge.vehicle]``
-* ``[sitl]``: the harness's own table (not read here)
+* ``[[agents]]``: ``id``, ``position_m`` and ``velocity_m_s`` (the start state, ENU), ``flavour``
+  (``px4``/``ardupilot``), ``airborne``, ``sysid``, ``mavlink`` (``udp``/``pty``), ``mavlink_host``
+* ``[bridge]``: the emulated autopilots, the simulated target's solver, radar rate, and the tables
+  ``[bridge.mavlink]``, ``[bridge.zenoh]``, ``[bridge.lockstep]``, ``[bridge.vehicle]``
+* ``[sitl]``: how `trackjam sitl` lays out its processes (ports, warm-up, security)
 
-:func:`load_scenario` maps both onto the flat, typed :class:`Scenario` the bridge runs on.
+`trackjam sitl` hands the bridge a scenario written by dumping this model (`sim_bridge.sitl.plan`),
+so every process reads its files with the same model. Defaults: `companion.defaults`.
 """
 from __future__ import annotations
 
-import tomllib
 from pathlib import Path
-from typing import Annotated, Literal
+from typing import TYPE_CHECKING, Annotated, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+import numpy as np
+from pydantic import Field, model_validator
 
-Finite = Annotated[float, Field(allow_inf_nan=False)]
-Positive = Annotated[float, Field(gt=0, allow_inf_nan=False)]
-NonNeg = Annotated[float, Field(ge=0, allow_inf_nan=False)]
-Vec3 = tuple[Finite, Finite, Finite]
-Vec6 = tuple[Finite, Finite, Finite, Finite, Finite, Finite]
-Port = Annotated[int, Field(ge=0, le=65535)]
+from companion import defaults as D
+from companion.mission import Backend, MissionIn
+from companion.strict import ConfigError, NonNeg, Port, Positive, Strict, Vec3, load_toml, validate
 
+if TYPE_CHECKING:
+    from sim_bridge.world import TargetSpec
 
-class ScenarioError(ValueError):
-    """A scenario that does not load or validate; the message names the key."""
-
-
-class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
+#: a scenario that does not load or validate (the message names the key); the same class as ConfigError
+ScenarioError = ConfigError
+SCHEMA_VERSION = 1
 
 
-class OriginIn(_Strict):
-    lat_deg: Annotated[float, Field(gt=-90, lt=90)]
-    lon_deg: Annotated[float, Field(ge=-180, le=180)]
-    alt_m: Finite
-
-
-class RadarIn(_Strict):
-    range_m: Positive = 20.0
-    sigma_diag: tuple[Positive, Positive, Positive] = (0.5, 0.06283185307179587, 0.06283185307179587)  # Σ
-    rate_hz: Positive | None = None  # default: once per step
-
-
-class TargetIn(_Strict):
-    initial_state: Vec6  # μ0, ENU
-    goal: Vec3
-    process_noise_diag: tuple[NonNeg, NonNeg, NonNeg, NonNeg, NonNeg, NonNeg] = (1, 1, 1, 0.5, 0.5, 0.5)  # Q
-    v_max_m_s: Positive = 15.0
-    u_max_n: Positive = 10.0
-    smoothing: NonNeg = 0.01  # λ
-    horizon: Annotated[int, Field(ge=1, le=30)] = 5
-    mass_kg: Positive = 3.25
-    eta: Annotated[float, Field(ge=0, lt=1)] = 0.2
-    failsafe_jammed_s: NonNeg = 0.0  # K: land after K consecutive jammed seconds (0 = never)
-    release_s: NonNeg = 0.0  # the target holds its initial state until this sim time (SITL warm-up: engage first)
-    solver: str = "scip"  # or "bnb": P1 as a QP in the controls + exact obstacle branching (same optimum)
-    planner: Literal["p1", "none"] = "p1"  # "none": no control input (u = 0), for benchmarks of the bridge itself
-    mip_gap: Annotated[float, Field(gt=0, lt=1)] = 1e-9
-
-
-class AgentIn(_Strict):
+class AgentIn(Strict):
     id: Annotated[int, Field(ge=1, le=255)]
-    start_enu: Vec3
-    flavour: Literal["px4", "ardupilot"]
-    airborne: bool = False  # start hovering at start_enu (armed, Hold) instead of on the ground below it
-    sysid: Annotated[int, Field(ge=1, le=255)] | None = None  # default: the agent id
-    mavlink_host: str | None = None  # where its companion listens (default: mavlink.host); the many-hosts layout
+    position_m: Vec3  # start position (ENU)
+    velocity_m_s: Vec3 = [0.0, 0.0, 0.0]  # start velocity (ENU); the emulated vehicles start at rest
+    flavour: Literal["px4", "ardupilot"] = "px4"
+    #: start hovering at position_m (armed, holding: the paper's t = 0); false: on the ground below it
+    airborne: bool = True
+    sysid: Annotated[int, Field(ge=1, le=255)] | None = None  # the autopilot's MAVLink system id; default: id
     #: "pty": the API link on a pseudo-terminal (a serial port for the companion) instead of UDP; no GCS link
     mavlink: Literal["udp", "pty"] = "udp"
+    mavlink_host: str | None = None  # where its companion listens (default: bridge.mavlink.host)
 
 
-class ObstacleIn(_Strict):
-    min: Vec3
-    max: Vec3
+class EmulatedVehicleIn(Strict):
+    """The emulated autopilots' velocity loop and failsafes; speed and acceleration limits: `[airframe]`."""
 
-    @model_validator(mode="after")
-    def _ordered(self) -> "ObstacleIn":
-        if not all(h > lo for lo, h in zip(self.min, self.max)):
-            raise ValueError("every max coordinate must exceed the min coordinate")
-        return self
-
-
-class GeofenceIn(_Strict):
-    min_enu: Vec3
-    max_enu: Vec3
-    action: Literal["none", "hold", "rtl", "land"] = "hold"
-
-
-class VehicleIn(_Strict):
-    tau_s: Positive = 0.3
-    a_max_m_s2: Positive = 8.0
-    v_max_h_m_s: Positive = 20.0
-    offboard_loss_s: Positive = 1.0
-    guided_timeout_s: Positive = 3.0
-    link_loss_s: NonNeg = 0.0
+    tau_s: Positive = 0.3  # first-order lag of the velocity loop
+    offboard_loss_s: Positive = 1.0  # PX4 COM_OF_LOSS_T
+    guided_timeout_s: Positive = 3.0  # ArduCopter GUID_TIMEOUT
+    link_loss_s: NonNeg = 0.0  # client-heartbeat loss failsafe (0: off)
     link_loss_action: Literal["hold", "rtl", "land"] = "hold"
     battery_endurance_s: Positive = 1500.0
 
 
-class MavlinkIn(_Strict):
+class MavlinkIn(Strict):
     host: str = "127.0.0.1"
-    api_port_base: Port = 14540  # instance k sends its API link to api_port_base + k
-    gcs_port: Port = 14550  # 0: no GCS link
+    api_port_base: Port = D.MAVLINK_API_PORT_BASE  # instance k sends its API link to api_port_base + k
+    gcs_port: Port = D.MAVLINK_GCS_PORT  # 0: no GCS link
     local_api_port_base: Port = 0  # 0: ephemeral local ports
     signing_key_hex: Annotated[str, Field(pattern=r"^([0-9a-fA-F]{64})?$")] = ""
     signing_key_file: str = ""  # a key file (32 raw bytes or 64 hex digits); overrides signing_key_hex
     pty_link_dir: str = ""  # agents on a pty: symlink <dir>/agent<id> -> the slave (e.g. /dev/pts/3); "" = none
 
 
-class ZenohIn(_Strict):
-    listen: tuple[str, ...] = ("tcp/127.0.0.1:7447",)
-    connect: tuple[str, ...] = ()
+class BridgeZenohIn(Strict):
+    listen: list[str] = [f"tcp/127.0.0.1:{D.ZENOH_PORT_BASE}"]
+    connect: list[str] = []
     tls_dir: str | None = None  # the team's certificates: TLS-only, mTLS, ACL; the bridge presents "bridge"
 
 
-class LockstepIn(_Strict):
-    deadline_s: Positive = 5.0  # wall-time per step before advancing without the missing companions
-    substep_s: Positive = 0.1  # physics + telemetry period inside a step (sim time)
+class LockstepIn(Strict):
+    deadline_s: Annotated[float, Field(gt=0, le=600)] = 5.0  # wall time per step before advancing without the missing
+    substep_s: Annotated[float, Field(gt=0, le=1)] = 0.1  # physics + telemetry period inside a step (sim time)
     wait_for_companions: Annotated[int, Field(ge=0)] = 0  # hold step 0 until this many are alive
     wait_for_recorder: bool = False  # and until a recorder is subscribed (so a run's recording starts at step 0)
     start_timeout_s: Positive = 60.0
@@ -132,117 +85,117 @@ class LockstepIn(_Strict):
     max_speedup: NonNeg = 0.0
 
 
-class Scenario(_Strict):
-    """The flat, typed view of a scenario that the bridge runs on (built by :func:`parse_scenario`)."""
-
-    mission: Annotated[str, Field(pattern=r"^[A-Za-z0-9_-]{1,64}$")]
-    dt_s: Positive = 1.0
-    seed: Annotated[int, Field(ge=0)] = 0
-    duration_s: Positive | None = None  # stop after this much sim time (None: run until stopped)
-    origin: OriginIn
-    radar: RadarIn = RadarIn()
-    target: TargetIn
-    agents: Annotated[tuple[AgentIn, ...], Field(min_length=1)]
-    obstacles: tuple[ObstacleIn, ...] = ()
-    geofence: GeofenceIn | None = None
-    vehicle: VehicleIn = VehicleIn()
-    mavlink: MavlinkIn = MavlinkIn()
-    zenoh: ZenohIn = ZenohIn()
-    lockstep: LockstepIn = LockstepIn()
-
-    @model_validator(mode="after")
-    def _ids(self) -> "Scenario":
-        ids = [a.id for a in self.agents]
-        if len(set(ids)) != len(ids):
-            raise ValueError(f"agent ids must be unique, got {ids}")
-        sysids = [a.sysid or a.id for a in self.agents]
-        if len(set(sysids)) != len(sysids):
-            raise ValueError(f"agent sysids must be unique, got {sysids}")
-        return self
-
-
-class BridgeIn(_Strict):
-    """The ``[bridge]`` table of a scenario file."""
+class BridgeIn(Strict):
+    """`[bridge]`: what `trackjam bridge` runs besides the mission (the emulated autopilots, the target)."""
 
     geofence_action: Literal["none", "hold", "rtl", "land"] = "hold"
-    radar_rate_hz: Positive | None = None
-    target_planner: Literal["p1", "none"] = "p1"
-    target_solver: str = "bnb"  # exact structured P1 (companion.core.planning.p1_structured); "scip": the same P1 as an MIQP
-    target_mip_gap: Annotated[float, Field(gt=0, lt=1)] = 1e-9  # relative gap of the target's P1 solve
-    vehicle: VehicleIn = VehicleIn()
+    radar_rate_hz: Positive | None = None  # default: once per step
+    target_planner: Literal["p1", "none"] = "p1"  # "none": no control input (u = 0), for benchmarks of the bridge
+    target_solver: Backend = D.BACKEND  # the simulated target's P1 ("bnb": exact structured P1)
+    target_mip_gap: Annotated[float, Field(gt=0, lt=1)] = D.TARGET_MIP_GAP
+    vehicle: EmulatedVehicleIn = EmulatedVehicleIn()
     mavlink: MavlinkIn = MavlinkIn()
-    zenoh: ZenohIn = ZenohIn()
+    zenoh: BridgeZenohIn = BridgeZenohIn()
     lockstep: LockstepIn = LockstepIn()
 
 
-class SimKeysIn(_Strict):
-    """The simulation-only keys of a scenario file."""
+SitlPort = Annotated[int, Field(ge=1024, le=65000)]
 
-    schema_version: Annotated[int, Field(ge=1)] | None = None
+
+class SitlIn(Strict):
+    """`[sitl]`: how `trackjam sitl` lays out its processes. Signed MAVLink over mTLS + ACL unless `insecure`."""
+
+    warmup_s: Annotated[float, Field(ge=0, le=120)] = 6.0  # the target holds while the team engages
+    mavlink_port_base: SitlPort = D.MAVLINK_API_PORT_BASE
+    gcs_port: Annotated[int, Field(ge=0, le=65000)] = D.MAVLINK_GCS_PORT
+    zenoh_port_base: SitlPort = D.ZENOH_PORT_BASE  # bridge listens here, companion i on base + i, recorder on base + 200
+    lockstep_deadline_s: Annotated[float, Field(gt=0, le=60)] = 10.0
+    max_speedup: Annotated[float, Field(ge=0, le=1e6)] = 0.0  # lock-step at most this × real time (0: unpaced)
+    per_solve_budget_s: Annotated[float, Field(gt=0, le=10)] = 0.5
+    #: plain TCP and unsigned MAVLink (debugging only; `trackjam sitl --insecure`)
+    insecure: bool = False
+    #: a MAVLink 2 signing key file (relative to the scenario file); empty: a fresh key per run
+    signing_key_file: str = ""
+    #: the team's certificates (`trackjam certs`, relative to the scenario file); empty: a fresh team CA per run
+    tls_dir: str = ""
+    # the many-hosts layout: each companion in its own network namespace on a veth bridge (needs root)
+    netns: bool = False
+    netns_subnet: Annotated[str, Field(pattern=r"^(10|172\.(1[6-9]|2[0-9]|3[01])|192\.168)(\.\d{1,3}){1,2}$")] = "10.77.0"
+    console_port: SitlPort = 8080  # `trackjam sitl --console`: the console's HTTP port on 127.0.0.1
+    #: free space the run directory needs at start (recording, logs, tlogs); less is an error before any part starts
+    min_free_mb: Annotated[float, Field(ge=0, le=1e6)] = 50.0
+
+
+class ScenarioIn(MissionIn):
+    """One scenario: the mission every drone flies plus what only a simulation needs."""
+
+    schema_version: Literal[1] = SCHEMA_VERSION
     description: str = ""
-    seed: Annotated[int, Field(ge=0)] = 0
-    duration_steps: Annotated[int, Field(ge=1)] | None = None
-    agents: Annotated[tuple[AgentIn, ...], Field(min_length=1)]
+    seed: Annotated[int, Field(ge=0)]
+    duration_steps: Annotated[int, Field(ge=1, le=100_000)] | None = None  # None: the bridge runs until stopped
+    agents: Annotated[list[AgentIn], Field(min_length=1, max_length=255)]
     bridge: BridgeIn = BridgeIn()
-    sitl: dict[str, object] = {}
+    sitl: SitlIn = SitlIn()
+
+    @model_validator(mode="after")
+    def _simulation(self) -> "ScenarioIn":
+        errors = []
+        ids = [a.id for a in self.agents]
+        if sorted(ids) != list(range(1, len(ids) + 1)):
+            errors.append(f"agents: ids must be 1..N without gaps or repeats, got {ids}")
+        sysids = [a.sysid or a.id for a in self.agents]
+        if len(set(sysids)) != len(sysids):
+            errors.append(f"agents: sysids must be unique, got {sysids}")
+        if self.target.goal_m is None:
+            errors.append("target.goal_m: the simulated target needs a goal to fly P1 to")
+        lo, hi = self.area.min, self.area.max
+        for k, a in enumerate(self.agents):
+            if not all(l <= p <= h for l, p, h in zip(lo, a.position_m, hi)):
+                errors.append(f"agents.{k}.position_m: {a.position_m} is outside the area {lo}..{hi}")
+        if errors:
+            raise ValueError("; ".join(errors))
+        return self
+
+    # --- typed views -----------------------------------------------------------------------------
+    def mission_in(self) -> MissionIn:
+        """The mission part alone: what every companion reads from this file."""
+        return MissionIn.model_validate(self.model_dump(include=set(MissionIn.model_fields)))
+
+    def agent_states(self) -> np.ndarray:
+        """(N, 6) start states in id order."""
+        ordered = sorted(self.agents, key=lambda a: a.id)
+        return np.array([a.position_m + a.velocity_m_s for a in ordered], dtype=float)
+
+    @property
+    def duration_s(self) -> float | None:
+        return None if self.duration_steps is None else self.duration_steps * self.dt_s
+
+    def target_spec(self) -> "TargetSpec":
+        """The simulated target (eq. target_dynamics): P1 toward its goal with the mission's target model."""
+        from sim_bridge.world import TargetSpec
+
+        t, b = self.target, self.bridge
+        return TargetSpec(np.asarray(t.mu0, float), np.asarray(t.goal_m, float), np.diag(t.Q_diag),
+                          t.vehicle.v_max_m_s, t.vehicle.u_max_n, t.smoothing, self.planner.horizon,
+                          self.target_model(), self.obstacle_cuboids(),
+                          0.0 if t.failsafe_jammed_steps is None else t.failsafe_jammed_steps * self.dt_s,
+                          b.target_solver, b.target_planner, b.target_mip_gap)
 
 
-def load_scenario(path: str | Path) -> Scenario:
-    try:
-        data = tomllib.loads(Path(path).read_text())
-    except (OSError, tomllib.TOMLDecodeError) as exc:
-        raise ScenarioError(f"{path}: {exc}") from None
-    return parse_scenario(data, str(path))
-
-
-def parse_scenario(data: dict[str, object], source: str = "scenario") -> Scenario:
-    """Validate a scenario (mission keys + simulation keys) and map it to the bridge's :class:`Scenario`."""
-    from companion.mission import SCENARIO_ONLY_KEYS, MissionIn
-
-    mission_part = {k: v for k, v in data.items() if k not in SCENARIO_ONLY_KEYS}
-    sim_part = {k: v for k, v in data.items() if k in SCENARIO_ONLY_KEYS}
-    try:
-        m = MissionIn.model_validate(mission_part)
-        sim = SimKeysIn.model_validate(sim_part)
-    except ValidationError as exc:
-        raise ScenarioError(f"{source}: {_errors(exc)}") from None
-    if m.target.goal_m is None:
-        raise ScenarioError(f"{source}: target.goal_m: the simulated target needs a goal to fly P1 to")
-    b, t = sim.bridge, m.target
-    flat = {
-        "mission": m.mission, "dt_s": m.dt_s, "seed": sim.seed,
-        "duration_s": None if sim.duration_steps is None else sim.duration_steps * m.dt_s,
-        "origin": m.origin.model_dump(),
-        "radar": {"range_m": m.radar.range_m, "sigma_diag": tuple(m.radar.Sigma_diag), "rate_hz": b.radar_rate_hz},
-        "target": {"initial_state": tuple(t.mu0), "goal": tuple(t.goal_m), "process_noise_diag": tuple(t.Q_diag),
-                   "v_max_m_s": t.vehicle.v_max_m_s, "u_max_n": t.vehicle.u_max_n, "smoothing": t.smoothing,
-                   "horizon": m.planner.horizon, "mass_kg": t.vehicle.mass_kg, "eta": t.vehicle.eta,
-                   "failsafe_jammed_s": 0.0 if t.failsafe_jammed_steps is None else t.failsafe_jammed_steps * m.dt_s,
-                   "solver": b.target_solver, "planner": b.target_planner, "mip_gap": b.target_mip_gap,
-                   "release_s": m.start_s},  # before the mission starts the target holds (SITL warm-up)
-        "agents": [a.model_dump() for a in sim.agents],
-        "obstacles": [o.model_dump() for o in m.obstacles],
-        "geofence": {"min_enu": tuple(m.area.min), "max_enu": tuple(m.area.max), "action": b.geofence_action},
-        "vehicle": b.vehicle.model_copy(update={"v_max_h_m_s": m.agent_vehicle.v_max_m_s}).model_dump(),
-        "mavlink": b.mavlink.model_dump(), "zenoh": b.zenoh.model_dump(), "lockstep": b.lockstep.model_dump(),
-    }
-    try:
-        sc = Scenario.model_validate(flat)
-    except ValidationError as exc:  # cross-field checks (unique ids) on the mapped scenario
-        raise ScenarioError(f"{source}: {_errors(exc)}") from None
-    if sc.mavlink.signing_key_file:
+def parse_scenario(data: object, source: str | Path = "scenario") -> ScenarioIn:
+    """Validate a parsed scenario (a TOML/JSON mapping); ConfigError names the bad key."""
+    sc = validate(ScenarioIn, data, source)
+    key = sc.bridge.mavlink.signing_key_file
+    if key:
         from companion.signing import SigningKeyError, load_signing_key
 
         try:
-            load_signing_key(sc.mavlink.signing_key_file)
+            load_signing_key(key)
         except SigningKeyError as exc:
-            raise ScenarioError(f"{source}: bridge.mavlink.signing_key_file: {exc}") from None
+            raise ConfigError(f"{source}: bridge.mavlink.signing_key_file: {exc}") from None
     return sc
 
 
-def _errors(exc: ValidationError) -> str:
-    lines = []
-    for e in exc.errors():
-        loc = ".".join(str(p) for p in e["loc"]) or "(scenario)"
-        lines.append(f"{loc}: {e['msg']}")
-    return "; ".join(lines)
+def load_scenario(path: str | Path) -> ScenarioIn:
+    """Read and validate a scenario file; nothing runs half-configured."""
+    return parse_scenario(load_toml(path), path)

@@ -19,6 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from companion import defaults as D
 from companion.core import radar
 from companion.core.geometry import Cuboid
 from companion.core.models import PointMassModel
@@ -41,9 +42,9 @@ class TargetSpec:
     model: PointMassModel
     obstacles: Sequence[Cuboid] = ()
     failsafe_jammed_s: float = 0.0
-    solver: str = "scip"  # or "bnb" (companion.core.planning.p1_structured)
+    solver: str = D.BACKEND  # "bnb": exact structured P1 (companion.core.planning.p1_structured); or "scip"
     planner: str = "p1"  # or "none": u = 0
-    mip_gap: float = 1e-9  # solve_p1's default: exact
+    mip_gap: float = D.TARGET_MIP_GAP  # exact
 
 
 @dataclass(frozen=True)

@@ -99,7 +99,7 @@ def write_scenario(path: "os.PathLike[str]", agents: list[tuple[int, str, tuple[
              "[area]", f"min = {list(map(float, area[0]))}", f"max = {list(map(float, area[1]))}", "",
              "[target]", "mu0 = [95.0, 95.0, 30.0, 3.0, 3.0, 0.0]", "goal_m = [286.0, 282.0, 30.0]", ""]
     for aid, flavour, start in agents:
-        lines += ["[[agents]]", f"id = {aid}", f'flavour = "{flavour}"', f"start_enu = {list(start)}",
+        lines += ["[[agents]]", f"id = {aid}", f'flavour = "{flavour}"', f"position_m = {list(map(float, start))}",
                   f"airborne = {'true' if aid in airborne else 'false'}", ""]
     lines += ["[bridge]", f'target_planner = "{target_planner}"', bridge_extra, "", "[bridge.mavlink]", f"api_port_base = {api_port_base}",
               f"gcs_port = {gcs_port or 0}", "",

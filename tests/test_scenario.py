@@ -1,4 +1,4 @@
-"""Scenario and sweep files: the shipped ones load; a bad one fails at load naming its key."""
+"""Scenario and sweep files: one format for every reader; the shipped ones load; a bad one fails naming its key."""
 from __future__ import annotations
 
 from pathlib import Path
@@ -11,6 +11,57 @@ from sim_bridge.experiment.sweep import load_sweep, trial_scenario
 
 ROOT = Path(__file__).resolve().parents[1]
 FIG4 = ROOT / "config" / "scenarios" / "paper_fig4.toml"
+SHIPPED = sorted((ROOT / "config" / "scenarios").glob("*.toml")) + [ROOT / "tests" / "data" / "short_scenario.toml"]
+
+
+@pytest.mark.parametrize("path", SHIPPED, ids=[p.name for p in SHIPPED])
+def test_every_shipped_scenario_loads_under_every_reader(path: Path, tmp_path: Path) -> None:
+    """experiment, sitl (and the files it writes), bridge and companion read the same file with one model."""
+    from companion.mission import load_agent_config, load_mission
+    from sim_bridge.scenario import load_scenario as load_bridge
+    from sim_bridge.sitl.plan import prepare
+
+    sc = load_bridge(path)
+    assert load_mission(path) == sc.mission_in()  # the companion's view is the scenario's mission part
+    if sc.duration_steps is not None:
+        assert load_scenario(path) == sc  # trackjam experiment
+    plan = prepare(path, tmp_path / "run")  # trackjam sitl
+    flown = load_bridge(plan.bridge_file)  # what its bridge reads
+    assert flown.mission_in().model_copy(update={"start_s": 0.0, "safety": sc.safety}) == \
+        sc.mission_in().model_copy(update={"start_s": 0.0})  # the mission the companions fly is the file's
+    assert [(a.id, a.flavour, a.position_m) for a in flown.agents] == [(a.id, a.flavour, a.position_m) for a in sc.agents]
+    for aid, f in plan.agent_files.items():
+        cfg, mission = load_agent_config(f)  # what each companion reads
+        assert cfg.agent_id == aid and mission == flown.mission_in() and not cfg.insecure
+        assert cfg.flavour == sc.agents[aid - 1].flavour
+
+
+def test_the_harness_writes_its_files_by_dumping_the_model(tmp_path: Path) -> None:
+    """Secure by default (per-run CA, certificates, signing key); `insecure` writes none; dump and load agree."""
+    from sim_bridge.scenario import load_scenario as load_bridge
+    from sim_bridge.sitl.plan import dump_model, prepare
+
+    plan = prepare(FIG4, tmp_path / "run")
+    assert plan.secure and plan.bridge_endpoint.startswith("tls/")
+    assert (tmp_path / "run/certs/ca.pem").is_file() and (tmp_path / "run/certs/agent-3.key").stat().st_mode & 0o077 == 0
+    assert Path(plan.sitl.signing_key_file).stat().st_mode & 0o077 == 0
+    flown = load_bridge(plan.bridge_file)
+    assert dump_model(flown) == plan.bridge_file.read_text()  # a fixed point: nothing is lost or renamed
+    assert flown.bridge.mavlink.signing_key_file == plan.sitl.signing_key_file
+    assert flown.bridge.zenoh.tls_dir == plan.sitl.tls_dir and flown.start_s == 6.0 and flown.duration_steps == 26
+    assert flown.bridge.lockstep.wait_for_companions == 3
+    plain = prepare(FIG4, tmp_path / "plain", insecure=True)
+    assert not plain.secure and plain.bridge_endpoint.startswith("tcp/") and not (tmp_path / "plain/certs").exists()
+    assert "insecure = true" in plain.agent_files[1].read_text()
+
+
+@pytest.mark.parametrize("name", ["paper_fig4", "paper_fig5", "paper_fig7", "demo"])
+def test_the_drones_solver_is_the_default(name: str) -> None:
+    from companion import defaults
+
+    sc = load_scenario(ROOT / "config" / "scenarios" / f"{name}.toml")
+    assert sc.planner.backend == defaults.BACKEND == "bnb" and sc.bridge.target_solver == "bnb"
+    assert sc.planner.qp_limit == defaults.QP_LIMIT and sc.planner_settings().backend == "bnb"
 
 
 @pytest.mark.parametrize("name", ["paper_fig4", "paper_fig5", "paper_fig7"])
@@ -52,6 +103,14 @@ def _fig4_with(tmp_path: Path, old: str, new: str) -> Path:
         ("seed = 4\n", "", "seed"),  # required key missing
         ("mu0 = [95.0, 95.0, 30.0, 3.0, 3.0, 0.0]", "mu0 = [95.0, 95.0, 30.0]", "target.mu0"),
         ("id = 3", "id = 5", "agents"),  # ids must be 1..N
+        ("[planner]", "[planner]\nbackend = \"bnbb\"", "planner.backend: 'bnbb' is not one of"),
+        ("[planner]", "[planner]\nbackend = \"gurobbi\"", "(did you mean 'gurobi'?)"),
+        ("[planner]", "[planner]\nbacknd = \"bnb\"", "unknown key planner.backnd (did you mean planner.backend?)"),
+        ("[planner]", "[planner]\ninterference_polytope = \"sphere\"", "planner.interference_polytope"),
+        ("id = 3", "id = 3\nflavour = \"inav\"", "agents.2.flavour"),
+        ("[planner]", "[sitl]\nflavours = [\"px4\"]\n\n[planner]", "unknown key sitl.flavours"),
+        ("[planner]", "[bridge]\ntarget_solver = \"cplex\"\n\n[planner]", "bridge.target_solver"),
+        ("duration_steps = 20\n", "", "duration_steps: required"),
         ("goal_m = [250.0, 250.0, 30.0]", "goal_m = [250.0, 250.0, nan]", "target.goal_m"),
         ("[planner]", "[radar]\nrange_m = -20.0\n\n[planner]", "radar.range_m"),
         ("[planner]", "[[obstacles]]\nmin = [0.0, 0.0, 0.0]\nmax = [10.0, -1.0, 5.0]\n\n[planner]", "obstacles.0"),
@@ -77,7 +136,11 @@ def test_cli_bad_scenario_exits_2_and_runs_nothing(tmp_path: Path, capsys: pytes
     assert "planner.weights.w4" in capsys.readouterr().err
     assert not out.exists()
     assert main(["experiment", str(FIG4), "--out", str(out), "--set", "planner.wieghts.w2=0"]) == 2
-    assert "planner.wieghts" in capsys.readouterr().err
+    assert "unknown key planner.wieghts (did you mean planner.weights?)" in capsys.readouterr().err
+    assert main(["experiment", str(FIG4), "--out", str(out), "--set", "planner.backend=gurobbi"]) == 2
+    err = capsys.readouterr().err
+    assert "planner.backend: 'gurobbi' is not one of 'bnb', 'scip', 'gurobi' (did you mean 'gurobi'?)" in err
+    assert len(err.strip().splitlines()) == 1 and not out.exists()
 
 
 def test_overrides() -> None:

@@ -23,7 +23,7 @@ def run(args: argparse.Namespace) -> int:
     from companion.mission import ConfigError, load_agent_config
 
     try:
-        cfg, mission = load_agent_config(args.config)
+        cfg, mission = load_agent_config(args.config, check_key_permissions=not args.check)  # --check: own line
     except ConfigError as exc:
         if args.check:
             print(f"FAIL config    {exc}")

@@ -6,7 +6,7 @@ from pathlib import Path
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("scenario", help="scenario TOML (the experiments' format, plus optional [sitl] and [safety])")
+    p.add_argument("scenario", help="scenario TOML (the one format of trackjam experiment / sitl / bridge)")
     p.add_argument("--out", required=True, help="run directory (created)")
     p.add_argument("--realtime", action="store_true", help="wall-clock instead of lock-step")
     p.add_argument("--timeout", type=float, default=600.0, help="wall-time limit of the whole run (s)")
@@ -14,6 +14,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    "or 'heartbeat:agent=1,at=8,for=4;deny:agent=1,at=8,for=4' (see sim_bridge/sitl/chaos.py)")
     p.add_argument("--impair", default="", help="degraded links without netem, e.g. 'loss=20,delay=50,jitter=20' "
                    "(%%, ms, ms) on every companion's Zenoh and MAVLink link (needs root; sim_bridge/impair.py)")
+    p.add_argument("--insecure", action="store_true",
+                   help="plain TCP and unsigned MAVLink (debugging; default: a per-run team CA, mTLS + ACL, signing)")
     p.add_argument("--console", action="store_true",
                    help="also run the operator console (http://127.0.0.1:[sitl] console_port, default 8080)")
 
@@ -40,13 +42,12 @@ def run(args: argparse.Namespace) -> int:
 
     out = Path(args.out)
     try:
-        _, sitl, _, _ = load(args.scenario)
-        check_output_dir(out, sitl.min_free_mb)
+        check_output_dir(out, load(args.scenario).sitl.min_free_mb)
     except (ScenarioFileError, OutputDirError) as exc:
         raise UsageError(str(exc)) from exc
     try:
         rec = run_sitl(args.scenario, out, realtime=args.realtime, timeout_s=args.timeout, console=args.console,
-                       chaos=args.chaos, impair=args.impair)
+                       chaos=args.chaos, impair=args.impair, insecure=args.insecure)
     except (ScenarioFileError, ChaosSpecError, ImpairSpecError) as exc:
         raise UsageError(str(exc)) from exc
     except SitlError as exc:

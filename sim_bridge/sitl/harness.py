@@ -128,7 +128,7 @@ def _python() -> list[str]:
 
 def run_sitl(scenario: str | Path, out_dir: str | Path, *, realtime: bool = False, timeout_s: float = 600.0,
              progress_stream: TextIO | None = sys.stderr, console: bool = False, chaos: str = "",
-             impair: str = "") -> Path:
+             impair: str = "", insecure: bool = False) -> Path:
     """Fly the scenario; returns the MCAP recording's path. Raises SitlError when a part fails.
 
     With `console`, the operator console runs too, as one more part (`gcs.toml` in the run directory).
@@ -140,7 +140,7 @@ def run_sitl(scenario: str | Path, out_dir: str | Path, *, realtime: bool = Fals
     from sim_bridge.sitl.chaos import ChaosPlan, ChaosSpecError, parse_chaos
 
     chaos_plan = ChaosPlan(parse_chaos(chaos))
-    plan = prepare(scenario, out_dir, realtime=realtime)
+    plan = prepare(scenario, out_dir, realtime=realtime, insecure=insecure)
     unknown = sorted({a.agent for a in chaos_plan.actions} - set(plan.agent_files))
     if unknown:
         raise ChaosSpecError(f"chaos: no agent {unknown} in the scenario")
@@ -309,5 +309,5 @@ def _scenario_info(plan: RunPlan, realtime: bool) -> dict[str, Any]:
         "agent_ids": [a.id for a in sc.agents], "goal_m": list(sc.target.goal_m),
         "goal_size_m": list(sc.target.goal_size_m), "area_min_m": list(sc.area.min), "area_max_m": list(sc.area.max),
         "obstacles": [[list(o.min), list(o.max)] for o in sc.obstacles], "start_s": plan.sitl.warmup_s,
-        "flavours": plan.sitl.flavours or ["px4"] * len(sc.agents), "realtime": realtime, "seed": sc.seed,
+        "flavours": [a.flavour for a in sc.agents], "realtime": realtime, "seed": sc.seed,
     }

@@ -1,62 +1,35 @@
-"""From one scenario file to the files every SITL process reads.
+"""From one scenario file to the files every SITL process reads, each written by dumping its model.
 
-The scenario is the experiments' format (`sim_bridge.experiment.scenario`),
-so the same `paper_fig4.toml` runs in process or in SITL. Two optional tables
-only SITL reads: `[sitl]` (flavours, ports, warm-up, lock-step deadline) and
-`[safety]` (handed to the companions' mission file). From it we write:
-- `scenario.toml` — the mission (what every companion reads, `companion.mission`) plus the
-  simulation keys the bridge reads (`sim_bridge.scenario`): one file, two readers;
-- `agents/agentN.toml` — one per companion.
+The scenario (`sim_bridge.scenario.ScenarioIn`) is the one every command reads, so the same
+`paper_fig4.toml` runs in process, in SITL and under the standalone bridge. From it we write:
+- `scenario.toml` — the same model, with the run's layout filled in (ports, warm-up, lock-step,
+  keys): the bridge reads it as a scenario, every companion as its mission file;
+- `agents/agentN.toml` — one `companion.mission.AgentConfigIn` per companion.
+
+Secure by default: unless `[sitl] insecure = true` (or `trackjam sitl --insecure`), a run without
+its own `tls_dir` / `signing_key_file` gets a fresh team CA and certificates (`certs/`) and a fresh
+MAVLink signing key (`keys/mavlink.key`), and flies signed MAVLink over Zenoh mTLS + ACL.
 """
 from __future__ import annotations
 
-import tomllib
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated, Any, Literal
+from typing import Any
 
-from pydantic import Field, ValidationError
-
-from companion.instances import format_validation_error
-from companion.mission import SafetyIn, Strict
-from sim_bridge.experiment.scenario import ScenarioIn
+from companion.mission import AgentConfigIn, ZenohIn
+from companion.strict import ConfigError
+from sim_bridge.scenario import ScenarioIn, SitlIn, load_scenario
 from sim_bridge.sitl.netns import NetnsLayout
 
-Port = Annotated[int, Field(ge=1024, le=65000)]
-
-
-class SitlIn(Strict):
-    flavours: list[Literal["px4", "ardupilot"]] = []  # per agent in file order; missing -> "px4"
-    airborne: bool = True  # agents start hovering at their scenario positions (the paper's t = 0)
-    warmup_s: Annotated[float, Field(ge=0, le=120)] = 6.0  # the target holds while the team engages
-    mavlink_port_base: Port = 14540
-    gcs_port: Annotated[int, Field(ge=0, le=65000)] = 14550
-    zenoh_port_base: Port = 7447  # bridge listens here, companion i on base + i, recorder on base + 200
-    lockstep_deadline_s: Annotated[float, Field(gt=0, le=60)] = 10.0
-    max_speedup: Annotated[float, Field(ge=0, le=1e6)] = 0.0  # lock-step at most this × real time (0: unpaced)
-    per_solve_budget_s: Annotated[float, Field(gt=0, le=10)] = 0.5
-    #: MAVLink 2 signing on every companion <-> autopilot link (32 raw bytes or 64 hex digits; relative to
-    #: the scenario file). Empty: unsigned.
-    signing_key_file: str = ""
-    #: Zenoh TLS-only with mTLS and the team ACL: the team's certificates (`trackjam certs`, relative to the
-    #: scenario file). Empty: plain TCP on loopback.
-    tls_dir: str = ""
-    # the many-hosts layout: each companion in its own network namespace on a veth bridge (needs root)
-    netns: bool = False
-    netns_subnet: Annotated[str, Field(pattern=r"^(10|172\.(1[6-9]|2[0-9]|3[01])|192\.168)(\.\d{1,3}){1,2}$")] = "10.77.0"
-    console_port: Port = 8080  # `trackjam sitl --console`: the console's HTTP port on 127.0.0.1
-    #: free space the run directory needs at start (recording, logs, tlogs); less is an error before any part starts
-    min_free_mb: Annotated[float, Field(ge=0, le=1e6)] = 50.0
-
-
-class ScenarioFileError(ValueError):
-    pass
+#: a scenario that `trackjam sitl` cannot fly; the message names the key (the same class as ConfigError)
+ScenarioFileError = ConfigError
+TEAM_CERTS = ["ca.pem", "console.pem", "bridge.pem", "recorder.pem"]
 
 
 @dataclass(frozen=True)
 class RunPlan:
-    scenario: ScenarioIn
-    sitl: SitlIn
+    scenario: ScenarioIn  # as the user wrote it (its [sitl] paths resolved)
+    sitl: SitlIn  # the run's: tls_dir and signing_key_file set unless insecure
     out_dir: Path
     bridge_file: Path
     mission_file: Path
@@ -64,6 +37,10 @@ class RunPlan:
     bridge_endpoint: str
     recorder_endpoint: str
     netns: NetnsLayout | None = None  # set: companions run in these namespaces
+
+    @property
+    def secure(self) -> bool:
+        return bool(self.sitl.tls_dir and self.sitl.signing_key_file)
 
 
 def _toml_value(v: Any) -> str:
@@ -79,7 +56,7 @@ def _toml_value(v: Any) -> str:
 
 
 def dump_toml(data: dict[str, Any]) -> str:
-    """A small TOML writer for our config shapes (scalars, arrays, tables, arrays of tables)."""
+    """A small TOML writer for our config shapes (scalars, arrays, tables, arrays of tables); None is left out."""
     lines: list[str] = []
 
     def table(prefix: str, d: dict[str, Any]) -> None:
@@ -100,25 +77,16 @@ def dump_toml(data: dict[str, Any]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def load(scenario_path: str | Path) -> tuple[ScenarioIn, SitlIn, SafetyIn, dict[str, Any]]:
+def dump_model(model: Any) -> str:
+    """A config model as the TOML its own loader reads back (None fields are the defaults: left out)."""
+    return dump_toml(model.model_dump(mode="json", exclude_none=True))
+
+
+def load(scenario_path: str | Path) -> ScenarioIn:
+    """The scenario, its [sitl] key and certificate paths resolved next to it and checked."""
     p = Path(scenario_path)
-    try:
-        raw = tomllib.loads(p.read_text(encoding="utf-8"))
-    except (OSError, tomllib.TOMLDecodeError) as exc:
-        raise ScenarioFileError(f"{p}: {exc}") from None
-    sitl_raw, safety_raw = raw.pop("sitl", {}), raw.pop("safety", {})
-    try:
-        sc = ScenarioIn.model_validate(raw)
-    except ValidationError as exc:
-        raise ScenarioFileError(f"{p}: {format_validation_error(exc)}") from None
-    try:
-        sitl = SitlIn.model_validate(sitl_raw)
-    except ValidationError as exc:
-        raise ScenarioFileError(f"{p}: sitl.{format_validation_error(exc)}") from None
-    try:
-        safety = SafetyIn.model_validate(safety_raw)
-    except ValidationError as exc:
-        raise ScenarioFileError(f"{p}: safety.{format_validation_error(exc)}") from None
+    sc = load_scenario(p)
+    sitl = sc.sitl
     if sitl.signing_key_file:
         from companion.signing import SigningKeyError, load_signing_key
 
@@ -130,22 +98,38 @@ def load(scenario_path: str | Path) -> tuple[ScenarioIn, SitlIn, SafetyIn, dict[
         sitl = sitl.model_copy(update={"signing_key_file": str(key_path)})
     if sitl.tls_dir:
         tls = (p.parent / sitl.tls_dir).resolve()
-        missing = [n for n in ["ca.pem", "console.pem", "bridge.pem", "recorder.pem"]
-                   + [f"agent-{a.id}.pem" for a in sc.agents] if not (tls / n).is_file()]
+        missing = [n for n in TEAM_CERTS + [f"agent-{a.id}.pem" for a in sc.agents] if not (tls / n).is_file()]
         if missing:
             raise ScenarioFileError(f"{p}: sitl.tls_dir: {tls} lacks {missing} (trackjam certs --team N --out DIR)")
         sitl = sitl.model_copy(update={"tls_dir": str(tls)})
-    if sitl.flavours and len(sitl.flavours) != len(sc.agents):
-        raise ScenarioFileError(f"{p}: sitl.flavours has {len(sitl.flavours)} entries for {len(sc.agents)} agents")
-    return sc, sitl, safety, raw
+    return sc.model_copy(update={"sitl": sitl})
 
 
-def prepare(scenario_path: str | Path, out_dir: str | Path, realtime: bool = False) -> RunPlan:
-    sc, sitl, safety, raw = load(scenario_path)
+def _secure(sitl: SitlIn, out: Path, n_agents: int) -> SitlIn:
+    """The run's own team CA + certificates and signing key where the scenario names none."""
+    update: dict[str, str] = {}
+    if not sitl.tls_dir:
+        from companion.zenoh_security import generate_team_certs
+
+        generate_team_certs(out / "certs", n_agents, days=2)
+        update["tls_dir"] = str((out / "certs").resolve())
+    if not sitl.signing_key_file:
+        from companion.signing import write_signing_key
+
+        update["signing_key_file"] = str(write_signing_key(out / "keys" / "mavlink.key").resolve())
+    return sitl.model_copy(update=update)
+
+
+def prepare(scenario_path: str | Path, out_dir: str | Path, realtime: bool = False,
+            insecure: bool = False) -> RunPlan:
+    """Write the run's files into `out_dir`; `insecure` (or `[sitl] insecure`): no generated keys."""
+    sc = load(scenario_path)
     out = Path(out_dir)
     (out / "agents").mkdir(parents=True, exist_ok=True)
     (out / "logs").mkdir(parents=True, exist_ok=True)
-    origin = sc.origin.model_dump() if sc.origin is not None else {"lat_deg": 35.1456, "lon_deg": 33.4105, "alt_m": 150.0}
+    sitl = sc.sitl.model_copy(update={"insecure": sc.sitl.insecure or insecure})
+    if not sitl.insecure:
+        sitl = _secure(sitl, out, len(sc.agents))
     zb = sitl.zenoh_port_base
     layout = NetnsLayout.for_run(str(out.resolve()), sitl.netns_subnet, [a.id for a in sc.agents]) if sitl.netns else None
     host = layout.host_ip if layout is not None else "127.0.0.1"
@@ -157,41 +141,38 @@ def prepare(scenario_path: str | Path, out_dir: str | Path, realtime: bool = Fal
     bridge_ep = f"{proto}/{host}:{zb}"
     recorder_ep = f"{proto}/{host}:{zb + 200}"
     warm_steps = int(round(sitl.warmup_s / sc.dt_s))
-    flavours = sitl.flavours or ["px4"] * len(sc.agents)
-    # One file serves both: the bridge reads mission + simulation keys, the companions skip the latter.
-    mission = {k: v for k, v in raw.items() if k not in ("schema_version", "description", "seed", "duration_steps", "agents")}
-    mission["origin"] = origin
-    mission["start_s"] = warm_steps * sc.dt_s
-    safety_d = safety.model_dump()
-    if sc.agents[0].position_m[2] > 1.0:  # agents start in the air: "take off" to their altitude
-        safety_d["takeoff_altitude_m"] = float(sc.agents[0].position_m[2])
-    mission["safety"] = safety_d
-    scenario = dict(mission)
-    scenario.update({
-        "seed": sc.seed, "duration_steps": warm_steps + sc.duration_steps,
-        "agents": [{"id": a.id, "start_enu": list(a.position_m), "flavour": flavours[k], "airborne": sitl.airborne,
-                    "mavlink_host": agent_host(a.id) if layout is not None else None}
-                   for k, a in enumerate(sc.agents)],
-        "bridge": {"geofence_action": "hold",
-                   "mavlink": {"host": host, "api_port_base": sitl.mavlink_port_base, "gcs_port": sitl.gcs_port,
-                               "signing_key_file": sitl.signing_key_file},
-                   "zenoh": {"listen": [bridge_ep], "tls_dir": sitl.tls_dir or None},
-                   "lockstep": {"deadline_s": sitl.lockstep_deadline_s, "wait_for_companions": len(sc.agents), "wait_for_recorder": True,
-                                "start_timeout_s": 60.0, "max_speedup": sitl.max_speedup}},
+    safety = sc.safety
+    if sc.agents[0].airborne and sc.agents[0].position_m[2] > 1.0:  # agents start in the air: "take off" there
+        safety = safety.model_copy(update={"takeoff_altitude_m": float(sc.agents[0].position_m[2])})
+    b = sc.bridge
+    bridge = b.model_copy(update={
+        "mavlink": b.mavlink.model_copy(update={"host": host, "api_port_base": sitl.mavlink_port_base,
+                                                "gcs_port": sitl.gcs_port, "signing_key_file": sitl.signing_key_file}),
+        "zenoh": b.zenoh.model_copy(update={"listen": [bridge_ep], "connect": [], "tls_dir": sitl.tls_dir or None}),
+        "lockstep": b.lockstep.model_copy(update={
+            "deadline_s": sitl.lockstep_deadline_s, "wait_for_companions": len(sc.agents), "wait_for_recorder": True,
+            "start_timeout_s": 60.0, "max_speedup": sitl.max_speedup}),
     })
+    agents = [a.model_copy(update={"mavlink_host": agent_host(a.id) if layout is not None else None})
+              for a in sc.agents]
+    flown = sc.model_copy(update={
+        "start_s": warm_steps * sc.dt_s, "safety": safety, "bridge": bridge, "agents": agents, "sitl": sitl,
+        "duration_steps": None if sc.duration_steps is None else warm_steps + sc.duration_steps})
+    text = dump_model(flown)
     bridge_file = out / "scenario.toml"
-    bridge_file.write_text(dump_toml(scenario), encoding="utf-8")
-    mission_file = bridge_file
+    bridge_file.write_text(text, encoding="utf-8")
+    load_scenario(bridge_file)  # what the processes will read: validated with the same model before any starts
     agent_files = {}
-    for k, a in enumerate(sc.agents):
-        cfg = {"agent_id": a.id, "mission_file": str(mission_file.resolve()),
-               "mavlink_url": f"udpin:{agent_host(a.id)}:{sitl.mavlink_port_base + a.id - 1}",
-               "flavour": flavours[k], "clock": "sim", "lockstep": not realtime, "log_dir": str((out / "logs").resolve()),
-               "per_solve_budget_s": sitl.per_solve_budget_s, "seed": sc.seed,
-               "signing_key_file": sitl.signing_key_file or None,
-               "zenoh": {"listen": [f"{proto}/{agent_host(a.id)}:{zb + a.id}"], "connect": [bridge_ep],
-                         "tls_dir": sitl.tls_dir or None}}
+    for a in sc.agents:
+        cfg = AgentConfigIn(
+            agent_id=a.id, mission_file=str(bridge_file.resolve()),
+            mavlink_url=f"udpin:{agent_host(a.id)}:{sitl.mavlink_port_base + a.id - 1}", flavour=a.flavour,
+            system_id=a.sysid, clock="sim", lockstep=not realtime, log_dir=str((out / "logs").resolve()),
+            per_solve_budget_s=sitl.per_solve_budget_s, seed=sc.seed,
+            signing_key_file=sitl.signing_key_file or None, insecure=sitl.insecure,
+            zenoh=ZenohIn(listen=[f"{proto}/{agent_host(a.id)}:{zb + a.id}"], connect=[bridge_ep],
+                          tls_dir=sitl.tls_dir or None))
         f = out / "agents" / f"agent{a.id}.toml"
-        f.write_text(dump_toml(cfg), encoding="utf-8")
+        f.write_text(dump_model(cfg), encoding="utf-8")
         agent_files[a.id] = f
-    return RunPlan(sc, sitl, out, bridge_file, mission_file, agent_files, bridge_ep, recorder_ep, layout)
+    return RunPlan(sc, sitl, out, bridge_file, bridge_file, agent_files, bridge_ep, recorder_ep, layout)

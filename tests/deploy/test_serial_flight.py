@@ -38,7 +38,7 @@ def pty_scenario(tmp: Path, mission: str, zport: int, mav_port: int, steps: int,
 def agent_config(tmp: Path, scenario: Path, url: str, listen: int, connect: int) -> Path:
     cfg = tmp / "agent1.toml"
     cfg.write_text(f'agent_id = 1\nmission_file = "{scenario}"\nmavlink_url = "{url}"\nclock = "sim"\n'
-                   f'log_dir = "{tmp / "logs"}"\nper_solve_budget_s = 0.5\n'
+                   f'log_dir = "{tmp / "logs"}"\nper_solve_budget_s = 0.5\ninsecure = true\n'
                    f'[zenoh]\nlisten = ["tcp/127.0.0.1:{listen}"]\nconnect = ["tcp/127.0.0.1:{connect}"]\n')
     return cfg
 

@@ -51,7 +51,7 @@ def test_verify_catches_a_broken_unit(tmp_path: Path) -> None:
 def _agent_config(tmp: Path, mav_port: int) -> Path:
     cfg = tmp / "agent1.toml"
     cfg.write_text(f'agent_id = 1\nmission_file = "{ROOT / "config/scenarios/demo.toml"}"\n'
-                   f'mavlink_url = "udpin:127.0.0.1:{mav_port}"\nclock = "sim"\nlog_dir = "{tmp / "logs"}"\n'
+                   f'mavlink_url = "udpin:127.0.0.1:{mav_port}"\nclock = "sim"\nlog_dir = "{tmp / "logs"}"\ninsecure = true\n'
                    "[zenoh]\nlisten = []\nconnect = []\n")
     return cfg
 

@@ -25,7 +25,7 @@ ROOT = Path(__file__).resolve().parents[2]
 
 
 def scenario_text(name: str, n_agents: int, zenoh_base: int, mav_base: int, steps: int = 300,
-                  sitl_extra: str = "", particles: int = 200, planner_extra: str = "", max_speedup: float = 0.0) -> str:
+                  sitl_extra: str = "", particles: int = 200, planner_extra: str = "", max_speedup: float = 0.0, insecure: bool = True) -> str:
     starts = [(110.0, 70.0), (80.0, 70.0), (80.0, 100.0), (120.0, 110.0), (60.0, 85.0)]
     agents = "".join(f"[[agents]]\nid = {i + 1}\nposition_m = [{starts[i][0]}, {starts[i][1]}, 30.0]\n\n"
                      for i in range(n_agents))
@@ -49,6 +49,7 @@ particles = {particles}
 
 [sitl]
 warmup_s = 2.0
+insecure = {"true" if insecure else "false"}  # the tests' observers use plain sessions; secure runs: test_zenoh_tls_acl
 zenoh_port_base = {zenoh_base}
 mavlink_port_base = {mav_base}
 gcs_port = 0

@@ -30,6 +30,9 @@ EXTRA = """
 [bridge.vehicle]
 link_loss_s = 3.0
 link_loss_action = "land"
+
+[safety]
+takeoff_altitude_m = 10.0  # below the ceiling of this low area
 """
 AREA = ((-50.0, -50.0, 0.0), (350.0, 350.0, 15.0))
 

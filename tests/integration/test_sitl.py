@@ -92,8 +92,8 @@ def test_sitl_flies_fig4_close_to_the_in_process_run_on_the_same_seed(tmp_path):
     """
     text = (ROOT / "config/scenarios/paper_fig4.toml").read_text().replace('mission = "paper_fig4"', 'mission = "ci_fig4"')
     text = text.replace('agent_goal = "target_prediction"', 'agent_goal = "target_prediction"\nbackend = "bnb"')
-    text += ('\n[sitl]\nflavours = ["px4", "ardupilot", "px4"]\nwarmup_s = 5.0\nzenoh_port_base = 22300\n'
-             'mavlink_port_base = 22400\ngcs_port = 0\n')
+    text = text.replace("id = 2\n", 'id = 2\nflavour = "ardupilot"\n')
+    text += '\n[sitl]\nwarmup_s = 5.0\nzenoh_port_base = 22300\nmavlink_port_base = 22400\ngcs_port = 0\n'
     sc = tmp_path / "fig4.toml"
     sc.write_text(text)
     exp = subprocess.run([sys.executable, "-m", "companion.cli.main", "experiment", str(sc), "--out", str(tmp_path / "inproc")],
@@ -224,7 +224,7 @@ def test_land_on_cmd_all_lands_every_vehicle_and_ctrl_c_cleans_up(tmp_path):
     text = sc.read_text().replace("failsafe_jammed_steps = 5\n", "")
     sc.write_text(text)
     run = tmp_path / "run"
-    proc = subprocess.Popen([sys.executable, "-m", "companion.cli.main", "sitl", str(sc), "--out", str(run)],
+    proc = subprocess.Popen([sys.executable, "-m", "companion.cli.main", "sitl", str(sc), "--out", str(run), "--insecure"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT, start_new_session=True)
     # a console connects to the team's endpoints, not only to the bridge: a peer without a listen
     # endpoint of its own cannot count on being reached through gossip

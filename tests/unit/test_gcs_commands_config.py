@@ -188,7 +188,8 @@ def test_sitl_console_config_points_at_every_endpoint_of_the_run(tmp_path):
     sc.write_text(text)
     plan = prepare(sc, tmp_path / "run")
     c = gcs_config.load(write_console_config(plan))
-    assert c.cfg.zenoh.connect == [f"tcp/127.0.0.1:{18400 + i}" for i in range(4)]
+    assert c.cfg.zenoh.connect == [f"tls/127.0.0.1:{18400 + i}" for i in range(4)]  # a run is secure by default
+    assert c.signing_key is not None  # and its emergency links sign with the run's key
     assert c.cfg.zenoh.listen == [] and c.cfg.http.bind == "127.0.0.1:18590"
     assert [(v.agent_id, v.url, v.sysid) for v in c.cfg.emergency] == [(i, "udpin:127.0.0.1:25400", i) for i in (1, 2, 3)]
     assert c.mission is not None and c.mission.mission == "demo" and c.team == [1, 2, 3]
@@ -205,7 +206,7 @@ def test_sitl_console_config_in_the_many_hosts_layout_reaches_the_namespaces(tmp
         "warmup_s = 6.0", 'warmup_s = 6.0\nzenoh_port_base = 18400\ngcs_port = 25400\nnetns = true\nnetns_subnet = "10.77.9"')
     sc = tmp_path / "s.toml"
     sc.write_text(text)
-    c = gcs_config.load(write_console_config(prepare(sc, tmp_path / "run")))  # writes files; no namespace is made
+    c = gcs_config.load(write_console_config(prepare(sc, tmp_path / "run", insecure=True)))  # no namespace is made
     assert c.cfg.zenoh.connect == ["tcp/10.77.9.1:18400"] + [f"tcp/10.77.9.{10 + i}:{18400 + i}" for i in (1, 2, 3)]
     assert {v.url for v in c.cfg.emergency} == {"udpin:10.77.9.1:25400"}
     assert c.cfg.http.bind == "127.0.0.1:8080"

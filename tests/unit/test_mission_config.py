@@ -7,19 +7,21 @@ from companion.mission import ConfigError, load_agent_config, load_mission
 ROOT = Path(__file__).resolve().parents[2]
 
 
-def test_shipped_agent_configs_load():
+def test_shipped_agent_configs_load(caplog):
     for i in (1, 2, 3):
         cfg, mission = load_agent_config(ROOT / f"config/agents/agent{i}.toml")
         assert cfg.agent_id == i and cfg.autopilot_url == f"udpin:127.0.0.1:{14539 + i}"
+        assert cfg.insecure and f"INSECURE: agent {i}" in caplog.text  # the hand-run demo says so
         assert mission.mission == "demo" and mission.planner.horizon == 5
         lim = mission.safety_limits()
         assert lim.v_max_m_s == 20.0 and lim.geofence_max_enu_m == (300.0, 300.0, 100.0)
 
 
-def test_every_paper_scenario_is_a_mission_file():
-    for name in ("paper_fig4", "paper_fig5", "paper_fig7", "demo"):
-        m = load_mission(ROOT / f"config/scenarios/{name}.toml")
-        assert m.target.goal_m is not None
+def test_every_shipped_scenario_is_a_mission_file():
+    for path in sorted((ROOT / "config/scenarios").glob("*.toml")):
+        m = load_mission(path)
+        assert m.target.goal_m is not None and m.planner.backend == "bnb"
+        assert m.safety_limits().v_max_m_s <= m.airframe.v_max_m_s
 
 
 @pytest.mark.parametrize("text, key", [
@@ -29,6 +31,8 @@ def test_every_paper_scenario_is_a_mission_file():
     ("agent_id = 1\nmission_file = 'm.toml'\nflavour = 'inav'\n", "flavour"),
     ("agent_id = 1\nmission_file = 'm.toml'\nbogus = 1\n", "bogus"),
     ("agent_id = 1\nmission_file = 'm.toml'\n[zenoh]\nlisten = 3\n", "zenoh.listen"),
+    ("agent_id = 1\nmission_file = 'm.toml'\n", "zenoh.tls_dir: required"),  # secure unless told otherwise
+    ("agent_id = 1\nmission_file = 'm.toml'\ninsecure = 'true'\n", "insecure"),  # a bool, not a word
 ])
 def test_bad_agent_config_names_the_key(tmp_path, text, key):
     (tmp_path / "m.toml").write_text('mission = "m"\n[target]\nmu0 = [0,0,0,0,0,0]\ngoal_m = [1,1,1]\n')
@@ -48,6 +52,10 @@ def test_bad_agent_config_names_the_key(tmp_path, text, key):
     ('mission = "m"\n[target]\nmu0 = [0,0,0,0,0,0]\ngoal_m = [1,1,1]\n[area]\nmin = [0,0,0]\nmax = [10,-1,10]\n', "area"),
     ('mission = "m"\n[target]\nmu0 = [0,0,0,0,0,0]\ngoal_m = [1,1,nan]\n', "target.goal_m"),
     ('mission = "m"\n[target\n', "not valid TOML"),
+    ('mission = "m"\n[target]\nmu0 = [0,0,0,0,0,0]\ngoal_m = [1,1,1]\n[planner]\nbackend = "bnbb"\n',
+     "planner.backend: 'bnbb' is not one of 'bnb', 'scip', 'gurobi' (did you mean 'bnb'?)"),
+    ('mission = "m"\n[target]\nmu0 = [0,0,0,0,0,0]\ngoal_m = [1,1,1]\n[airframe]\nv_max_m_s = 10.0\n',
+     "agent_vehicle.v_max_m_s: 20.0 m/s exceeds the airframe's airframe.v_max_m_s 10.0 m/s"),
 ])
 def test_bad_mission_names_the_key(tmp_path, text, key):
     f = tmp_path / "m.toml"

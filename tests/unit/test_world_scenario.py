@@ -86,20 +86,25 @@ def test_scenario_loads_and_bad_values_name_their_key(tmp_path: Path) -> None:
 
     sc = load_scenario(SMOKE)
     assert sc.mission == "bridge_smoke" and [a.id for a in sc.agents] == [1, 2, 3]
-    assert sc.duration_s == 30.0 and sc.target.failsafe_jammed_s == 10.0 and sc.geofence is not None
-    assert sc.target.initial_state == (95.0, 95.0, 30.0, 3.0, 3.0, 0.0) and sc.vehicle.v_max_h_m_s == 20.0
-    # the same file is a valid mission file for the companions
+    assert sc.duration_s == 30.0 and sc.target_spec().failsafe_jammed_s == 10.0
+    assert sc.target.mu0 == [95.0, 95.0, 30.0, 3.0, 3.0, 0.0] and sc.airframe.v_max_m_s == 20.0
+    assert [a.airborne for a in sc.agents] == [False] * 3 and sc.agents[2].flavour == "ardupilot"
+    spec = sc.target_spec()  # the simulated target flies the mission's target model with the drones' solver
+    assert spec.solver == "bnb" and spec.v_max == 15.0 and spec.model.mass == 3.25 and spec.horizon == 5
+    # the same file is a valid mission file for the companions, and the scenario's mission part is that mission
     from companion.mission import load_mission
 
-    assert load_mission(SMOKE).mission == "bridge_smoke"
+    assert load_mission(SMOKE) == sc.mission_in()
     raw = tomllib.loads(SMOKE.read_text())
     for mutate, key in [(lambda d: d["agents"][1].update(flavour="inav"), "agents.1.flavour"),
+                        (lambda d: d["agents"][1].update(position_m=[900.0, 0.0, 0.0]), "agents.1.position_m"),
                         (lambda d: d["radar"].update(range_m=-1), "radar.range_m"),
                         (lambda d: d["target"].update(goal_m=[1, 2]), "target.goal_m"),
                         (lambda d: d.update(colour="red"), "colour"),
                         (lambda d: d["origin"].update(lat_deg=95), "origin.lat_deg"),
                         (lambda d: d["bridge"]["mavlink"].update(gcs_port=70000), "bridge.mavlink.gcs_port"),
                         (lambda d: d["bridge"].update(geofence_action="explode"), "bridge.geofence_action"),
+                        (lambda d: d["bridge"].update(target_solver="cplex"), "bridge.target_solver"),
                         (lambda d: d["target"].update(mu0=[float("nan")] * 6), "target.mu0")]:
         d = tomllib.loads(SMOKE.read_text())
         mutate(d)
@@ -107,10 +112,13 @@ def test_scenario_loads_and_bad_values_name_their_key(tmp_path: Path) -> None:
             parse_scenario(d)
     d = dict(raw)
     d["agents"] = [raw["agents"][0], raw["agents"][0]]
-    with pytest.raises(ScenarioError, match="unique"):
+    with pytest.raises(ScenarioError, match="ids must be 1..N"):
         parse_scenario(d)
     d = tomllib.loads(SMOKE.read_text())
-    d["target"]["goal_m"] = None
+    d["agents"][1]["sysid"] = 1
+    with pytest.raises(ScenarioError, match="sysids must be unique"):
+        parse_scenario(d)
+    d = tomllib.loads(SMOKE.read_text())
     d["target"].pop("goal_m")
     with pytest.raises(ScenarioError, match="goal_m"):
         parse_scenario(d)
@@ -118,6 +126,21 @@ def test_scenario_loads_and_bad_values_name_their_key(tmp_path: Path) -> None:
     bad.write_text("mission = 'x'\n[origin\n")
     with pytest.raises(ScenarioError):
         load_scenario(bad)
+
+
+def test_the_bridge_flies_every_shipped_scenario_as_written() -> None:
+    """The vehicles the bridge builds from each shipped file: the file's agents, flavours and start states."""
+    from companion.frames import GeodeticOrigin
+    from sim_bridge.bridge import build_vehicles
+    from sim_bridge.vehicle import Flavour
+
+    for path in sorted((SMOKE.parent).glob("*.toml")):
+        sc = load_scenario(path)
+        vs = build_vehicles(sc, GeodeticOrigin(sc.origin.lat_deg, sc.origin.lon_deg, sc.origin.alt_m), 0.0)
+        assert [v.agent_id for v in vs] == [a.id for a in sc.agents], path.name
+        for v, a in zip(vs, sc.agents):
+            assert v.vehicle.config.flavour is Flavour(a.flavour)
+            assert v.vehicle.config.v_max_h_m_s == sc.airframe.v_max_m_s
 
 
 def test_cli_bad_scenario_exits_2(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

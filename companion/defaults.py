@@ -1,0 +1,46 @@
+"""Every default of the project's configuration, in one place.
+
+The numbers are the paper's Sec. Simulation Setup unless marked otherwise; the config
+models (`companion.mission`, `companion.instances`, `sim_bridge.scenario`) and the simulated
+world take their defaults from here, so a value cannot differ between the drone and the bench.
+"""
+from __future__ import annotations
+
+import math
+
+# --- Sec. Simulation Setup ---------------------------------------------------------------------------
+DT_S = 1.0  # Δt
+AREA_MIN_M = (0.0, 0.0, 0.0)  # 300 × 300 × 100 m, also the geofence
+AREA_MAX_M = (300.0, 300.0, 100.0)
+ETA = 0.2  # drag η of eq. PhiGamma
+MASS_KG = 3.25  # m, target and agents
+Q_DIAG = (1.0, 1.0, 1.0, 0.5, 0.5, 0.5)  # process noise Q
+TARGET_V_MAX_M_S = 15.0
+TARGET_U_MAX_N = 10.0
+SMOOTHING = 0.01  # λ of eq. mission_objective
+AGENT_V_MAX_M_S = 20.0
+AGENT_U_MAX_N = 25.0
+RADAR_RANGE_M = 20.0  # R
+SIGMA_DIAG = (0.5, math.pi / 50, math.pi / 50)  # Σ of eq. measurement_model
+WEIGHT = 1.0  # w1 = w2 = w3
+HORIZON = 5  # T
+PARTICLES = 1500
+P0_DIAG = (2.0, 2.0, 2.0, 0.8, 0.8, 0.8)
+
+# --- not in the paper ----------------------------------------------------------------------------------
+#: the drones' solver: the exact structured branch-and-bound; "scip" and "gurobi" are cross-checks
+BACKEND = "bnb"
+#: per-solve work budget of "bnb" in node QPs (deterministic, unlike a time limit); 0: exact
+QP_LIMIT = 60
+TIME_LIMIT_S = 10.0
+MIP_GAP = 1e-4
+TARGET_MIP_GAP = 1e-9  # the simulated target's own P1: exact
+GOAL_SIZE_M = (20.0, 20.0, 20.0)
+ORIGIN = (35.1456, 33.4105, 150.0)  # lat, lon (deg), alt (m) of the ENU mission frame
+#: what the airframe can do (the emulated autopilot's limits; the planner's bounds must stay within)
+AIRFRAME_V_MAX_M_S = 20.0
+AIRFRAME_A_MAX_M_S2 = 8.0
+#: PX4 SITL port convention: instance k sends its API link to 14540 + k, its GCS link to 14550
+MAVLINK_API_PORT_BASE = 14540
+MAVLINK_GCS_PORT = 14550
+ZENOH_PORT_BASE = 7447
