@@ -85,30 +85,38 @@ class AirframeIn(Strict):
 
 
 class TargetIn(Strict):
+    """The target: the agents' prior, its model, and its goal region G."""
+
     mu0: Vec6  # prior mean of the target state N(μ0, P0)
-    P0_diag: PosVec6 = list(D.P0_DIAG)
+    P0_diag: PosVec6 = list(D.P0_DIAG)  # prior covariance P0 (diagonal)
     goal_m: Vec3 | None  # centroid G_o of the goal region; None: unknown (constant-velocity model)
-    goal_size_m: PosVec3 = list(D.GOAL_SIZE_M)
-    vehicle: PointMassIn = PointMassIn(v_max_m_s=D.TARGET_V_MAX_M_S, u_max_n=D.TARGET_U_MAX_N)
+    goal_size_m: PosVec3 = list(D.GOAL_SIZE_M)  # extent of the goal region (report and map)
+    vehicle: PointMassIn = PointMassIn(v_max_m_s=D.TARGET_V_MAX_M_S, u_max_n=D.TARGET_U_MAX_N)  # its P1 model
     smoothing: NonNeg = D.SMOOTHING  # λ of eq. mission_objective
-    Q_diag: PosVec6 = list(D.Q_DIAG)
+    Q_diag: PosVec6 = list(D.Q_DIAG)  # process noise Q (diagonal)
     #: simulation only: auto-land after K consecutive steps jammed; None = off
     failsafe_jammed_steps: Annotated[int, Field(ge=1)] | None = None
 
 
 class RadarIn(Strict):
-    range_m: Positive = D.RADAR_RANGE_M
-    Sigma_diag: PosVec3 = list(D.SIGMA_DIAG)
+    """The radar of every agent (eq. measurement_model, sensing_model)."""
+
+    range_m: Positive = D.RADAR_RANGE_M  # R: detection range, also the jamming radius
+    Sigma_diag: PosVec3 = list(D.SIGMA_DIAG)  # Σ: noise of range (m), azimuth and inclination (rad)
 
 
 class PlannerIn(Strict):
-    horizon: Annotated[int, Field(ge=2, le=20)] = D.HORIZON
-    weights: WeightsIn = WeightsIn()
+    """P3, the agents' planning problem (Sec. Distributed Control)."""
+
+    horizon: Annotated[int, Field(ge=2, le=20)] = D.HORIZON  # T, steps
+    weights: WeightsIn = WeightsIn()  # w1 (tracking), w2 (interference), w3 (goal) of eq. mi
+    #: G_o of the agents' terminal term: the predicted target position at t+T, or the target's goal
     agent_goal: Literal["target_prediction", "target_goal"] = "target_prediction"
+    #: the sensing polytope for interference: the paper's inscribed dodecahedron, or a keep-out one around R
     interference_polytope: Literal["inscribed", "circumscribed"] = "inscribed"
     #: "bnb": the drones' exact structured branch-and-bound; "scip", "gurobi": cross-checks
     backend: Backend = D.BACKEND
-    time_limit_s: Seconds = D.TIME_LIMIT_S
+    time_limit_s: Seconds = D.TIME_LIMIT_S  # per solve
     mip_gap: Annotated[float, Field(ge=0, lt=1)] = D.MIP_GAP
     # per-solve work budget of the structured P3 ("bnb"), in node QPs; past it the incumbent is flown.
     # Deterministic (a time limit is not: lock-step replays need the same plans under any load) and the
@@ -117,38 +125,44 @@ class PlannerIn(Strict):
 
 
 class EstimationIn(Strict):
+    """The particle filter and the target motion model it predicts with."""
+
     particles: Annotated[int, Field(ge=10, le=200_000)] = D.PARTICLES
+    #: "p1": the target flies P1 toward its goal (Γu kept); "zero_input": u = 0
     target_model: Literal["p1", "zero_input"] = "p1"
 
 
 class SafetyIn(Strict):
-    min_altitude_m: NonNeg = 5.0
+    """The companion's safety supervisor: what every setpoint is checked against, and its timeouts."""
+
+    min_altitude_m: NonNeg = 5.0  # the floor (ENU z)
     takeoff_altitude_m: Positive = 30.0
-    fence_margin_m: NonNeg = 2.0
-    obstacle_keepout_m: Annotated[float, Field(ge=0, le=100, allow_inf_nan=False)] = 2.0
-    lookahead_s: Annotated[float, Field(gt=0, le=30, allow_inf_nan=False)] = 2.0
-    estimate_max_age_s: Annotated[float, Field(gt=0, le=60, allow_inf_nan=False)] = 3.0
-    plan_max_age_s: Annotated[float, Field(gt=0, le=60, allow_inf_nan=False)] = 2.5
-    peer_link_timeout_s: Annotated[float, Field(gt=0, le=60, allow_inf_nan=False)] = 5.0
-    heartbeat_timeout_s: Annotated[float, Field(gt=0, le=30, allow_inf_nan=False)] = 3.0
-    hold_timeout_s: Annotated[float, Field(gt=0, le=600, allow_inf_nan=False)] = 15.0
+    fence_margin_m: NonNeg = 2.0  # kept inside the area (the geofence)
+    obstacle_keepout_m: Annotated[float, Field(ge=0, le=100, allow_inf_nan=False)] = 2.0  # obstacles inflated by
+    lookahead_s: Annotated[float, Field(gt=0, le=30, allow_inf_nan=False)] = 2.0  # a setpoint's path checked this far
+    estimate_max_age_s: Annotated[float, Field(gt=0, le=60, allow_inf_nan=False)] = 3.0  # older: hold
+    plan_max_age_s: Annotated[float, Field(gt=0, le=60, allow_inf_nan=False)] = 2.5  # older: hold
+    peer_link_timeout_s: Annotated[float, Field(gt=0, le=60, allow_inf_nan=False)] = 5.0  # no peer heard: hold
+    heartbeat_timeout_s: Annotated[float, Field(gt=0, le=30, allow_inf_nan=False)] = 3.0  # no autopilot: fault action
+    hold_timeout_s: Annotated[float, Field(gt=0, le=600, allow_inf_nan=False)] = 15.0  # holding longer: fault action
     fault_action: Literal["hold", "return", "land"] = "return"
 
 
 class MissionIn(Strict):
-    mission: MissionName
-    dt_s: Annotated[float, Field(gt=0, le=60, allow_inf_nan=False)] = D.DT_S
+    mission: MissionName  # the Zenoh key space trackjam/<mission>/...
+    dt_s: Annotated[float, Field(gt=0, le=60, allow_inf_nan=False)] = D.DT_S  # Δt, the planning step
     #: mission time at which the target prior N(μ0, P0) holds and tracking starts; before it the team holds
     start_s: NonNeg = 0.0
     origin: OriginIn = OriginIn(lat_deg=D.ORIGIN[0], lon_deg=D.ORIGIN[1], alt_m=D.ORIGIN[2])
     area: AreaIn = AreaIn()
+    #: the agents' point-mass model and bounds as the planner uses them
     agent_vehicle: PointMassIn = PointMassIn(v_max_m_s=D.AGENT_V_MAX_M_S, u_max_n=D.AGENT_U_MAX_N)
     airframe: AirframeIn = AirframeIn()
     target: TargetIn
     radar: RadarIn = RadarIn()
     planner: PlannerIn = PlannerIn()
     estimation: EstimationIn = EstimationIn()
-    obstacles: list[ObstacleIn] = []
+    obstacles: list[ObstacleIn] = []  # cuboids, min and max corners (ENU, m)
     safety: SafetyIn = SafetyIn()
 
     @model_validator(mode="after")

@@ -53,6 +53,10 @@ def run(args: argparse.Namespace) -> int:
         sc = parse_scenario(raw, args.scenario)  # the command line's values are validated like the file's
     except ScenarioError as exc:
         raise UsageError(str(exc)) from None
+    mav, zen = sc.bridge.mavlink, sc.bridge.zenoh
+    log.info("bridge %s: MAVLink %s; Zenoh %s", sc.mission,
+             "signed" if (mav.signing_key_file or mav.signing_key_hex) else "unsigned (stock clients without signing)",
+             "mTLS + ACL" if zen.tls_dir else "plain")
     return asyncio.run(_main(Bridge(sc, realtime=args.realtime, use_zenoh=not args.no_zenoh,
                                     tlog_dir=Path(args.tlog_dir) if args.tlog_dir else None), args.duration))
 

@@ -53,6 +53,8 @@ def test_the_harness_writes_its_files_by_dumping_the_model(tmp_path: Path) -> No
     plain = prepare(FIG4, tmp_path / "plain", insecure=True)
     assert not plain.secure and plain.bridge_endpoint.startswith("tcp/") and not (tmp_path / "plain/certs").exists()
     assert "insecure = true" in plain.agent_files[1].read_text()
+    assert plan.security_line().startswith("security: Zenoh mTLS + ACL") and "MAVLink 2 signed" in plan.security_line()
+    assert "INSECURE" in plain.security_line() and "INSECURE" not in plan.security_line()
 
 
 @pytest.mark.parametrize("name", ["paper_fig4", "paper_fig5", "paper_fig7", "demo"])
@@ -175,3 +177,17 @@ def test_bad_sweep_names_its_key(tmp_path: Path) -> None:
         "../scenarios/paper_fig4.toml", str(FIG4)), encoding="utf-8")
     with pytest.raises(ScenarioError, match="sampling.agent_radius"):
         load_sweep(p)
+
+
+def test_the_configuration_reference_is_generated_from_the_models() -> None:
+    """docs/configuration.md equals `python docs/gen_config_reference.py` output: the page cannot drift."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("gen_config_reference", ROOT / "docs" / "gen_config_reference.py")
+    assert spec is not None and spec.loader is not None
+    gen = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(gen)
+    page = (ROOT / "docs" / "configuration.md").read_text(encoding="utf-8")
+    assert page == gen.generate(), "docs/configuration.md is out of date: run python docs/gen_config_reference.py"
+    for key in ("`planner.backend`", "`agents.position_m`", "`sitl.insecure`", "`insecure`", "`airframe.v_max_m_s`"):
+        assert key in page

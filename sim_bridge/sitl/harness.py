@@ -169,6 +169,8 @@ def run_sitl(scenario: str | Path, out_dir: str | Path, *, realtime: bool = Fals
         parts.append(Part("console", console_argv(_python(), write_console_config(plan)), out / "logs" / "console.log"))
         if progress_stream is not None:
             progress_stream.write(f"console: http://127.0.0.1:{plan.sitl.console_port}/\n")
+    if progress_stream is not None:
+        progress_stream.write(plan.security_line() + "\n")
     from companion.zenoh_io import open_session
 
     progress = Progress()

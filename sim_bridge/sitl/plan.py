@@ -42,6 +42,12 @@ class RunPlan:
     def secure(self) -> bool:
         return bool(self.sitl.tls_dir and self.sitl.signing_key_file)
 
+    def security_line(self) -> str:
+        """What the run's links are, in one line (the harness prints it before anything starts)."""
+        zenoh = f"Zenoh mTLS + ACL (team CA in {self.sitl.tls_dir})" if self.sitl.tls_dir else "Zenoh plain TCP"
+        mav = "MAVLink 2 signed" if self.sitl.signing_key_file else "MAVLink unsigned"
+        return f"security: {zenoh}; {mav}" + ("" if self.secure else "  [INSECURE: debugging only]")
+
 
 def _toml_value(v: Any) -> str:
     if isinstance(v, bool):
