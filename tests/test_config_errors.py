@@ -257,11 +257,14 @@ def _cli(*argv: str) -> subprocess.CompletedProcess[str]:
                           text=True, timeout=120)
 
 
+@pytest.mark.slow  # seven CLI processes
 def test_cli_refusals_are_one_line_exit_2_without_traceback(tmp_path: Path) -> None:
     hostile = _write(tmp_path / "mission.toml", _set(MISSION, "agent_vehicle", {"v_max_m_s": 1000.0, "u_max_n": 25.0}))
     agent = _write(tmp_path / "agent.toml", {"agent_id": 1, "mission_file": str(hostile), "insecure": True})
     insecure = _write(tmp_path / "agent2.toml", {"agent_id": 1, "mission_file": str(hostile)})
     fig4 = str(ROOT / "config/scenarios/paper_fig4.toml")
+    typo = tmp_path / "typo.toml"
+    typo.write_text((ROOT / "config/scenarios/paper_fig4.toml").read_text().replace("[planner]", '[planner]\nbackend = "bnbb"'))
     runs = [
         (_cli("companion", "--config", str(agent)), "agent_vehicle.v_max_m_s"),
         (_cli("companion", "--config", str(insecure)), "zenoh.tls_dir: required"),
@@ -270,6 +273,8 @@ def test_cli_refusals_are_one_line_exit_2_without_traceback(tmp_path: Path) -> N
         (_cli("experiment", fig4, "--out", str(tmp_path / "x"), "--set", "planner.backnd=bnb"),
          "unknown key planner.backnd (did you mean planner.backend?)"),
         (_cli("bridge", str(hostile)), "seed"),  # a mission file is not a scenario: no seed, no agents
+        (_cli("sitl", str(typo), "--out", str(tmp_path / "x")), "(did you mean 'bnb'?)"),
+        (_cli("bridge", str(typo)), "planner.backend: 'bnbb' is not one of"),
     ]
     for res, needle in runs:
         err = res.stderr.strip()

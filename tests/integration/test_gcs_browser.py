@@ -101,7 +101,7 @@ def test_console_shows_the_team_lands_it_and_marks_a_dead_companion_lost(tmp_pat
 
     assert Path(CHROMIUM).exists(), f"{CHROMIUM} is missing: apt-get install chromium"
     run = tmp_path / "run"
-    plan = prepare(_scenario(tmp_path), run)
+    plan = prepare(_scenario(tmp_path), run, insecure=True)  # its observers use plain sessions
     # this test starts the parts itself, without a recorder: the bridge must not hold step 0 for one
     text = plan.bridge_file.read_text()
     assert "wait_for_recorder = true" in text
