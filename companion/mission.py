@@ -248,9 +248,11 @@ def mission_limit_errors(m: MissionIn) -> list[str]:
 
 
 class ZenohIn(Strict):
+    """This drone's Zenoh session: peer mode over the mesh, explicit endpoints, multicast scouting off."""
+
     mode: Literal["peer", "client"] = "peer"
-    listen: list[Annotated[str, Field(max_length=200)]] = []
-    connect: list[Annotated[str, Field(max_length=200)]] = []
+    listen: list[Annotated[str, Field(max_length=200)]] = []  # e.g. "tls/10.42.0.1:7447"
+    connect: list[Annotated[str, Field(max_length=200)]] = []  # every other drone's listen endpoint
     #: the team's certificates (`trackjam certs`): TLS-only, mTLS, ACL; this agent presents agent-<id>
     tls_dir: str | None = None
 
@@ -264,25 +266,25 @@ class AgentConfigIn(Strict):
     """
 
     agent_id: Annotated[int, Field(ge=1, le=255)]
-    mission_file: str
+    mission_file: str  # the team's mission (or scenario) file, relative to this file
     mavlink_url: str | None = None  # default: PX4 SITL convention udpin:127.0.0.1:(14540 + id − 1)
-    flavour: Literal["px4", "ardupilot", "auto"] = "auto"
+    flavour: Literal["px4", "ardupilot", "auto"] = "auto"  # "auto": from the autopilot's heartbeat
     system_id: Annotated[int, Field(ge=1, le=255)] | None = None  # the autopilot's; default = agent_id
     zenoh: ZenohIn = ZenohIn()
-    radar_source: Literal["sim"] = "sim"
-    clock: Literal["wall", "sim"] = "sim"
+    radar_source: Literal["sim"] = "sim"  # the bridge's simulated radar (the only source so far)
+    clock: Literal["wall", "sim"] = "sim"  # "wall" in the field; "sim": the bridge's clock
     lockstep: bool = True  # with clock "sim": the bridge waits for our step_done (False: real-time SITL, deadlines)
-    signing_key_file: str | None = None
+    signing_key_file: str | None = None  # MAVLink 2 signing key (32 raw bytes or 64 hex digits), mode 0400/0600
     #: fly without mTLS/ACL or MAVLink signing (debugging only): said in every log line at start
     insecure: Annotated[bool, Field(strict=True)] = False
-    log_dir: str = "runs/logs"
-    setpoint_rate_hz: Annotated[float, Field(ge=20, le=200)] = 20.0
-    status_rate_hz: Annotated[float, Field(ge=2, le=50)] = 2.0
-    per_solve_budget_s: Annotated[float, Field(gt=0, le=10, allow_inf_nan=False)] = 0.5
+    log_dir: str = "runs/logs"  # agent<id>.jsonl, one record per step
+    setpoint_rate_hz: Annotated[float, Field(ge=20, le=200)] = 20.0  # the tracker's setpoint stream
+    status_rate_hz: Annotated[float, Field(ge=2, le=50)] = 2.0  # agent/<id>/status to the console
+    per_solve_budget_s: Annotated[float, Field(gt=0, le=10, allow_inf_nan=False)] = 0.5  # P3 time per solve
     peer_wait_s: Annotated[float, Field(gt=0, le=60, allow_inf_nan=False)] = 2.0  # lock-step: longest wall wait for this step's peer messages
     fuse_window_s: Annotated[float, Field(gt=0, le=10, allow_inf_nan=False)] = 0.3  # real time: peers' estimates are awaited this long after the step starts
     autostart: bool = True  # engage without waiting for an operator command
-    seed: Annotated[int, Field(ge=0)] = 0
+    seed: Annotated[int, Field(ge=0)] = 0  # this drone's particle filter
 
     @field_validator("mavlink_url")
     @classmethod

@@ -77,7 +77,7 @@ def _bounds(metadata: list[Any]) -> str:
             parts.append(f"length ≤ {hi}")
         pattern = getattr(m, "pattern", None)
         if pattern:
-            parts.append(f"matches `{pattern}`")
+            parts.append("matches `" + pattern.replace("|", "\\|") + "`")
         if getattr(m, "strict", None):
             parts.append("strict")
     return ", ".join(parts)

@@ -35,10 +35,10 @@ SCHEMA_VERSION = 1
 
 
 class AgentIn(Strict):
-    id: Annotated[int, Field(ge=1, le=255)]
+    id: Annotated[int, Field(ge=1, le=255)]  # 1..N, also the MAVLink system id unless sysid
     position_m: Vec3  # start position (ENU)
     velocity_m_s: Vec3 = [0.0, 0.0, 0.0]  # start velocity (ENU); the emulated vehicles start at rest
-    flavour: Literal["px4", "ardupilot"] = "px4"
+    flavour: Literal["px4", "ardupilot"] = "px4"  # the emulated autopilot: PX4 (OFFBOARD) or ArduPilot (GUIDED)
     #: start hovering at position_m (armed, holding: the paper's t = 0); false: on the ground below it
     airborne: bool = True
     sysid: Annotated[int, Field(ge=1, le=255)] | None = None  # the autopilot's MAVLink system id; default: id
@@ -55,31 +55,37 @@ class EmulatedVehicleIn(Strict):
     guided_timeout_s: Positive = 3.0  # ArduCopter GUID_TIMEOUT
     link_loss_s: NonNeg = 0.0  # client-heartbeat loss failsafe (0: off)
     link_loss_action: Literal["hold", "rtl", "land"] = "hold"
-    battery_endurance_s: Positive = 1500.0
+    battery_endurance_s: Positive = 1500.0  # full to empty at hover
 
 
 class MavlinkIn(Strict):
-    host: str = "127.0.0.1"
+    """The emulated autopilots' MAVLink links (PX4 SITL port convention); signed when given a key."""
+
+    host: str = "127.0.0.1"  # the address the vehicles send from and to
     api_port_base: Port = D.MAVLINK_API_PORT_BASE  # instance k sends its API link to api_port_base + k
     gcs_port: Port = D.MAVLINK_GCS_PORT  # 0: no GCS link
     local_api_port_base: Port = 0  # 0: ephemeral local ports
-    signing_key_hex: Annotated[str, Field(pattern=r"^([0-9a-fA-F]{64})?$")] = ""
+    signing_key_hex: Annotated[str, Field(pattern=r"^([0-9a-fA-F]{64})?$")] = ""  # a key inline (tests); "" = none
     signing_key_file: str = ""  # a key file (32 raw bytes or 64 hex digits); overrides signing_key_hex
     pty_link_dir: str = ""  # agents on a pty: symlink <dir>/agent<id> -> the slave (e.g. /dev/pts/3); "" = none
 
 
 class BridgeZenohIn(Strict):
-    listen: list[str] = [f"tcp/127.0.0.1:{D.ZENOH_PORT_BASE}"]
+    """The bridge's Zenoh session (radar, clock, truth)."""
+
+    listen: list[str] = [f"tcp/127.0.0.1:{D.ZENOH_PORT_BASE}"]  # endpoints, e.g. "tls/127.0.0.1:7447"
     connect: list[str] = []
     tls_dir: str | None = None  # the team's certificates: TLS-only, mTLS, ACL; the bridge presents "bridge"
 
 
 class LockstepIn(Strict):
+    """Lock-step simulated time: the bridge advances when every live companion has finished its step."""
+
     deadline_s: Annotated[float, Field(gt=0, le=600)] = 5.0  # wall time per step before advancing without the missing
     substep_s: Annotated[float, Field(gt=0, le=1)] = 0.1  # physics + telemetry period inside a step (sim time)
     wait_for_companions: Annotated[int, Field(ge=0)] = 0  # hold step 0 until this many are alive
     wait_for_recorder: bool = False  # and until a recorder is subscribed (so a run's recording starts at step 0)
-    start_timeout_s: Positive = 60.0
+    start_timeout_s: Positive = 60.0  # longest wait for the companions (and recorder) before step 0
     # at most this many times faster than real time (0: as fast as the team steps). A holding team steps in
     # milliseconds: watched live (console, tests keyed to wall time) the mission would be over, battery and all
     max_speedup: NonNeg = 0.0
@@ -88,11 +94,11 @@ class LockstepIn(Strict):
 class BridgeIn(Strict):
     """`[bridge]`: what `trackjam bridge` runs besides the mission (the emulated autopilots, the target)."""
 
-    geofence_action: Literal["none", "hold", "rtl", "land"] = "hold"
+    geofence_action: Literal["none", "hold", "rtl", "land"] = "hold"  # the autopilots' own fence = the area
     radar_rate_hz: Positive | None = None  # default: once per step
     target_planner: Literal["p1", "none"] = "p1"  # "none": no control input (u = 0), for benchmarks of the bridge
     target_solver: Backend = D.BACKEND  # the simulated target's P1 ("bnb": exact structured P1)
-    target_mip_gap: Annotated[float, Field(gt=0, lt=1)] = D.TARGET_MIP_GAP
+    target_mip_gap: Annotated[float, Field(gt=0, lt=1)] = D.TARGET_MIP_GAP  # relative gap of the target's P1
     vehicle: EmulatedVehicleIn = EmulatedVehicleIn()
     mavlink: MavlinkIn = MavlinkIn()
     zenoh: BridgeZenohIn = BridgeZenohIn()
@@ -106,12 +112,12 @@ class SitlIn(Strict):
     """`[sitl]`: how `trackjam sitl` lays out its processes. Signed MAVLink over mTLS + ACL unless `insecure`."""
 
     warmup_s: Annotated[float, Field(ge=0, le=120)] = 6.0  # the target holds while the team engages
-    mavlink_port_base: SitlPort = D.MAVLINK_API_PORT_BASE
-    gcs_port: Annotated[int, Field(ge=0, le=65000)] = D.MAVLINK_GCS_PORT
+    mavlink_port_base: SitlPort = D.MAVLINK_API_PORT_BASE  # vehicle k's API link: base + k
+    gcs_port: Annotated[int, Field(ge=0, le=65000)] = D.MAVLINK_GCS_PORT  # every vehicle's GCS link; 0: none
     zenoh_port_base: SitlPort = D.ZENOH_PORT_BASE  # bridge listens here, companion i on base + i, recorder on base + 200
-    lockstep_deadline_s: Annotated[float, Field(gt=0, le=60)] = 10.0
+    lockstep_deadline_s: Annotated[float, Field(gt=0, le=60)] = 10.0  # bridge.lockstep.deadline_s
     max_speedup: Annotated[float, Field(ge=0, le=1e6)] = 0.0  # lock-step at most this × real time (0: unpaced)
-    per_solve_budget_s: Annotated[float, Field(gt=0, le=10)] = 0.5
+    per_solve_budget_s: Annotated[float, Field(gt=0, le=10)] = 0.5  # each companion's per_solve_budget_s
     #: plain TCP and unsigned MAVLink (debugging only; `trackjam sitl --insecure`)
     insecure: bool = False
     #: a MAVLink 2 signing key file (relative to the scenario file); empty: a fresh key per run
@@ -131,9 +137,9 @@ class ScenarioIn(MissionIn):
 
     schema_version: Literal[1] = SCHEMA_VERSION
     description: str = ""
-    seed: Annotated[int, Field(ge=0)]
+    seed: Annotated[int, Field(ge=0)]  # every random stream of the run (target noise, radar, filters) from it
     duration_steps: Annotated[int, Field(ge=1, le=100_000)] | None = None  # None: the bridge runs until stopped
-    agents: Annotated[list[AgentIn], Field(min_length=1, max_length=255)]
+    agents: Annotated[list[AgentIn], Field(min_length=1, max_length=255)]  # the team, ids 1..N
     bridge: BridgeIn = BridgeIn()
     sitl: SitlIn = SitlIn()
 
