@@ -1,20 +1,25 @@
 """One agent's planning step as pure functions (ARCHITECTURE "One planning step").
 
-estimate → fuse → predict → plan, arrays in and arrays out. The companion
-service calls these between its I/O; the in-process experiment runner calls
-the same functions, so a SITL run and an experiment differ only in transport.
+estimate → fuse → predict → plan, arrays in and arrays out. The step machine
+(`companion.step`) calls these; the companion service and the in-process
+experiment runner both drive that machine, so a SITL run and an experiment
+differ only in transport and vehicles. The two solves (P1 at the fused estimate,
+P3) are requests (`P1Request`, `P3Request`) that the driver runs with `solve`:
+in the solver process on a drone, inline in process.
 """
 from __future__ import annotations
 
 import logging
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 from numpy.typing import NDArray
 
 from companion.core.estimation.fusion import fuse_chain
-from companion.core.estimation.particle_filter import FilterResult, GaussianResetFilter
+from companion.core.estimation.particle_filter import (FilterResult, GaussianResetFilter, eap, log_likelihood,
+                                                        normalise, sample_gaussian)
 from companion.core.estimation.prediction import predict_trajectory
 from companion.core.geometry import Cuboid
 from companion.core.models import PointMassModel
@@ -44,6 +49,9 @@ class TargetModel:
     Q: Array
     goal: Array | None  # None: goal unknown -> near-constant-velocity model
     obstacles: Sequence[Cuboid] = ()
+    #: `[estimation] target_model`: "p1" (the paper's Γu terms, ARCHITECTURE "Target motion model") or
+    #: "zero_input" (u = 0 with the drag and Q of the model: the paper's eq. state_prediction without Γu, an ablation)
+    motion: Literal["p1", "zero_input"] = "p1"
 
 
 @dataclass(frozen=True)
@@ -62,12 +70,21 @@ class PlannerSettings:
     qp_limit: int = 0  # P3 work budget in node QPs (0: none), `[planner] qp_limit`
 
 
-def regularise_cov(cov: Array) -> Array:
+def floor_cov(cov: Array) -> tuple[Array, bool]:
+    """Symmetrise and clip eigenvalues to COV_FLOOR; True when the clipping changed something.
+
+    With few effective particles (one particle takes almost all the weight after a
+    sharp measurement) the EAP covariance is near-singular and eq. fusion1 inverts it.
+    """
     c = 0.5 * (np.asarray(cov, float) + np.asarray(cov, float).T)
     w, v = np.linalg.eigh(c)
     if w.min() >= COV_FLOOR:
-        return c
-    return (v * np.maximum(w, COV_FLOOR)) @ v.T
+        return c, False
+    return (v * np.maximum(w, COV_FLOOR)) @ v.T, True
+
+
+def regularise_cov(cov: Array) -> Array:
+    return floor_cov(cov)[0]
 
 
 def local_estimate(
@@ -78,6 +95,18 @@ def local_estimate(
     return filt.step(prior_mean, prior_cov, predicted_control, measurement, agent_pos, rng)
 
 
+def initial_estimate(
+    filt: GaussianResetFilter, prior_mean: Array, prior_cov: Array, measurement: Array | None, agent_pos: Array,
+    rng: np.random.Generator,
+) -> FilterResult:
+    """Step 3 at the first tracking step: the prior N(μ0, P0) already holds for x at this time (the mission's
+    `start_s`), so the filter weights samples of it without a transition (eq. particle_filter, update only)."""
+    particles = sample_gaussian(prior_mean, prior_cov, filt.n_particles, rng)
+    w, degenerate = normalise(log_likelihood(particles, measurement, agent_pos, filt.radius, filt.Sigma))
+    mean, cov = eap(particles, w)
+    return FilterResult(mean, cov, particles, degenerate, float(1.0 / np.sum(w**2)), measurement is not None)
+
+
 def fuse(estimates: Mapping[int, tuple[Array, Array]]) -> tuple[Array, Array]:
     """Step 4: covariance intersection in agent-id order over whatever estimates arrived."""
     return fuse_chain([(i, np.asarray(m, float), regularise_cov(P)) for i, (m, P) in estimates.items()])
@@ -86,9 +115,12 @@ def fuse(estimates: Mapping[int, tuple[Array, Array]]) -> tuple[Array, Array]:
 def target_controls(tm: TargetModel, mean: Array, horizon: int, time_limit: float | None = None) -> tuple[Array, str]:
     """The target's predicted controls u_t..u_{t+T-1}: P1 at the fused estimate toward its goal.
 
-    Returns (controls, model) with model "p1", or "cv" (zero input, the caller
-    inflates Q) when the goal is unknown or P1 has no usable plan.
+    Returns (controls, model) with model "p1"; "zero_input" when the mission asks for the
+    zero-input ablation; or "cv" (near-constant velocity, see `predict_target`) when the goal
+    is unknown or P1 has no usable plan.
     """
+    if tm.motion == "zero_input":
+        return np.zeros((horizon, 3)), "zero_input"
     if tm.goal is None:
         return np.zeros((horizon, 3)), "cv"
     s = np.asarray(mean, float).copy()
@@ -104,7 +136,10 @@ def target_controls(tm: TargetModel, mean: Array, horizon: int, time_limit: floa
 def predict_target(tm: TargetModel, mean: Array, cov: Array, controls: Array, model_used: str) -> tuple[Array, Array]:
     """Step 5: predicted target means (T, 6) and covariances over the horizon (eq. state_prediction).
 
-    The near-constant-velocity fallback removes the drag and inflates Q.
+    Two zero-input variants, on purpose: "cv" is the fallback when the target's goal is unknown
+    (ARCHITECTURE "Target motion model"): a target that keeps its speed, so the drag goes and Q
+    is inflated 4x for the unmodelled manoeuvres; "zero_input" is the paper's prediction with
+    u = 0 in the model as it is (drag and Q kept), the ablation that loses the target.
     """
     if model_used == "cv":
         cv = PointMassModel(tm.model.dt, 0.0, tm.model.mass)
@@ -141,3 +176,37 @@ def shifted_controls(controls: Array | None, horizon: int) -> Array | None:
     if c.shape != (horizon, 3):
         return None
     return np.vstack([c[1:], c[-1:]])
+
+
+@dataclass(frozen=True)
+class P1Request:
+    """Solve P1 at the fused estimate (step 5): `solve` answers (controls (T, 3), model used)."""
+
+    tm: TargetModel
+    mean: Array
+    horizon: int
+    time_limit_s: float | None
+
+
+@dataclass(frozen=True)
+class P3Request:
+    """Solve P3 for one agent (step 6): `solve` answers a PlanResult."""
+
+    ps: PlannerSettings
+    own_state: Array
+    target_prediction: Array
+    target_goal: Array | None
+    peer_plans: Mapping[int, Array]
+    time_limit_s: float | None
+    warm_start: Array | None = None
+
+
+SolveRequest = P1Request | P3Request
+
+
+def solve(request: SolveRequest) -> tuple[Array, str] | PlanResult:
+    """Run one solve request (pure, picklable: the companion runs it in its solver process)."""
+    if isinstance(request, P1Request):
+        return target_controls(request.tm, request.mean, request.horizon, request.time_limit_s)
+    return plan(request.ps, request.own_state, request.target_prediction, request.target_goal, request.peer_plans,
+                request.time_limit_s, request.warm_start)

@@ -1,20 +1,20 @@
 """The in-process closed loop of the paper's experiments (Sec. Performance Evaluation).
 
-No MAVLink, no Zenoh, no clock: the paper's exact models, stepped in lock-step.
-At every step t (time t·Δt):
+No MAVLink, no Zenoh, no wall clock: N companion step machines (`companion.step`, the
+code the drones fly) over an in-memory transport (`companion.step.team`), with ideal
+vehicles and the simulated target and radar. At every step t (time t·Δt):
 1. the target moves by eq. target_dynamics, x_t = Φx + Γu + ω, ω ~ N(0, Q), with u
    the first control of its own P1 toward its goal (or toward the ground once its
-   fail-safe triggered); agents move by eq. agent_dynamics with the first control
-   of their last plan;
+   fail-safe triggered); each agent's ideal vehicle (the paper's point-mass agent
+   model, eq. agent_dynamics) is where its adopted plan put it: the plan's first state;
 2. each agent takes a radar measurement with noise Σ when the target is within R;
-3. each agent runs its particle filter from the last fused Gaussian (ARCHITECTURE
-   step 3), the team fuses by covariance intersection in id order (eq. fusion1-2);
-4. P1 is solved at the fused estimate toward the known goal G; its controls drive
-   the prediction (eq. state_prediction) and the next step's filter transition;
-5. agents plan P3 sequentially: agent j sees this step's plans of agents i < j and
-   the predicted plans (last plan shifted, extended at constant velocity) of i > j.
-Every agent computes the same fusion chain and the same P1 from the same broadcast
-data, so the runner computes them once per step.
+3. the team runs one step of the step machines: particle filter, estimates broadcast and
+   fused by covariance intersection in id order (eq. fusion1-2), P1 at the fused estimate
+   for the prediction (eq. state_prediction), and P3 in sequence: agent j waits for this
+   step's plans of i < j and predicts the plans of i > j (last plan shifted, extended at
+   constant velocity).
+Every machine computes the same fusion chain from the same broadcast data; the runner
+checks that they agree and records agent 1's.
 
 Randomness: one SeedSequence tree from the scenario seed — the target (initial
 state, process noise) and per agent the radar noise and the filter — so the same
@@ -24,19 +24,19 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Callable
-from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 from numpy.typing import NDArray
 
+from companion import schema
 from companion.core import radar
-from companion.core.estimation.fusion import fuse_chain
-from companion.core.estimation.particle_filter import GaussianResetFilter, eap, log_likelihood, normalise, sample_gaussian
-from companion.core.estimation.prediction import predict_trajectory
+from companion.core.estimation.particle_filter import sample_gaussian
 from companion.core.metrics import consecutive_jammed, detections_sphere
 from companion.core.planning.p1 import P1Problem, solve_p1
-from companion.core.planning.p3 import P3Problem, solve_p3
-from companion.pipeline import shifted_controls
+from companion.mission import MissionIn
+from companion.step import StepConfig, StepMachine
+from companion.step.team import InMemoryTeam
 from sim_bridge.experiment.scenario import ScenarioIn
 from sim_bridge.report.recording import Recording
 
@@ -45,36 +45,23 @@ log = logging.getLogger(__name__)
 
 ProgressFn = Callable[[int, int], None]
 
-
-@dataclass
-class _Plan:
-    positions: Array  # (T, 3) t+1..t+T
-    velocities: Array  # (T, 3)
-    controls: Array  # (T, 3) v_t..v_{t+T-1}
-
-    def shifted(self, dt: float) -> "_Plan":
-        """The plan one step later: rows t+2..t+T plus one constant-velocity step (Sec. Distributed Control)."""
-        pos = np.vstack([self.positions[1:], self.positions[-1] + dt * self.velocities[-1]])
-        vel = np.vstack([self.velocities[1:], self.velocities[-1]])
-        ctl = np.vstack([self.controls[1:], np.zeros(3)])
-        return _Plan(pos, vel, ctl)
+#: ScenarioIn tables that are the companions' mission tables (the rest is simulation: agents, seed, duration)
+_MISSION_TABLES = ("mission", "dt_s", "area", "agent_vehicle", "target", "radar", "planner", "estimation", "obstacles")
 
 
-def constant_velocity_plan(state: Array, horizon: int, dt: float) -> _Plan:
-    """A peer's predicted plan before it has planned: its current state extrapolated at constant velocity."""
-    k = np.arange(1, horizon + 1, dtype=float)[:, None]
-    pos = state[0:3] + k * dt * state[3:6]
-    vel = np.repeat(state[None, 3:6], horizon, axis=0)
-    return _Plan(pos, vel, np.zeros((horizon, 3)))
+def mission_of(sc: ScenarioIn) -> MissionIn:
+    """The companions' mission of an experiment scenario (the one adapter between the two models)."""
+    data = sc.model_dump(include=set(_MISSION_TABLES))
+    if sc.origin is not None:
+        data["origin"] = sc.origin.model_dump()
+    return MissionIn.model_validate(data)
 
 
-def _first_control_p1(
-    sc: ScenarioIn, state: Array, goal: Array, backend: str
-) -> tuple[Array, bool]:
-    """Controls (T, 3) of P1 from `state` toward `goal`; zeros and False if P1 has no usable plan.
+def _target_control(sc: ScenarioIn, state: Array, goal: Array) -> tuple[Array, bool]:
+    """u_0 of the simulated target's own P1 from its true `state` toward `goal`; zeros and False if P1 fails.
 
-    The speed in the state is clipped to the target's v_max first: an estimate
-    can carry a speed no plan could bring back within the bound (InfeasibleBounds).
+    The speed in the state is clipped to the target's v_max first (a noisy state can carry a
+    speed no plan could bring back within the bound).
     """
     tv = sc.target.vehicle
     s = np.array(state, dtype=float)
@@ -86,51 +73,30 @@ def _first_control_p1(
     res = solve_p1(problem, backend=sc.planner.backend, time_limit=sc.planner.time_limit_s,
                    mip_gap=sc.planner.mip_gap)
     if not res.usable or res.controls is None:
-        log.warning("P1 from %s toward %s: %s (%s); using zero input", s[0:3], goal, res.status, res.message)
-        return np.zeros((sc.planner.horizon, 3)), False
-    return np.asarray(res.controls, dtype=float), True
+        log.warning("target P1 from %s toward %s: %s (%s); using zero input", s[0:3], goal, res.status, res.message)
+        return np.zeros(3), False
+    return np.asarray(res.controls[0], dtype=float), True
 
 
-#: smallest eigenvalue kept in a local covariance (m², (m/s)²) before fusion
-COV_FLOOR = 1e-4
+def _radar_report(agent_id: int, step: int, t: float, y: Array | None) -> schema.SimRadar:
+    return schema.SimRadar(sender="bridge", time_pertaining=t, time_sent=t, agent_id=agent_id, step=step,
+                           detected=y is not None, measurement=None if y is None else tuple(float(v) for v in y))
 
 
-def regularise_cov(cov: Array) -> tuple[Array, bool]:
-    """Symmetrise and clip eigenvalues to COV_FLOOR; True when clipping changed something.
+def run_experiment(sc: ScenarioIn, progress: ProgressFn | None = None,
+                   transport: Literal["memory", "wire"] = "memory") -> Recording:
+    """Run the closed loop of scenario `sc` for `sc.duration_steps` steps; returns the recording.
 
-    With few effective particles (one particle takes almost all the weight after
-    a sharp measurement) the EAP covariance is near-singular and covariance
-    intersection (eq. fusion1, which inverts it) fails.
+    `transport="wire"`: every message between the agents goes through its Zenoh payload (encode on
+    publish, decode and validate on receipt) as between the companions; the plans must not change.
     """
-    c = 0.5 * (cov + cov.T)
-    w, v = np.linalg.eigh(c)
-    if w.min() >= COV_FLOOR:
-        return c, False
-    return (v * np.maximum(w, COV_FLOOR)) @ v.T, True
-
-
-def _initial_update(
-    filt: GaussianResetFilter, mean: Array, cov: Array, y: Array | None, agent_pos: Array, rng: np.random.Generator
-) -> tuple[Array, Array]:
-    """Measurement update of the prior N(μ0, P0) at t = 0 (no transition: the prior is already of x_0)."""
-    particles = sample_gaussian(mean, cov, filt.n_particles, rng)
-    w, degenerate = normalise(log_likelihood(particles, y, agent_pos, filt.radius, filt.Sigma))
-    if degenerate:
-        log.warning("t=0: every particle weight is zero; keeping the prior")
-    return eap(particles, w)
-
-
-def run_experiment(sc: ScenarioIn, progress: ProgressFn | None = None) -> Recording:
-    """Run the closed loop of scenario `sc` for `sc.duration_steps` steps; returns the recording."""
     N, T, dt, K = len(sc.agents), sc.planner.horizon, sc.dt_s, sc.duration_steps
     R = sc.radar.range_m
     Sigma = np.diag(sc.radar.Sigma_diag)
     Q = np.diag(sc.target.Q_diag)
-    tmodel, amodel = sc.target_model(), sc.agent_model()
-    weights = sc.weights()
-    obstacles = sc.obstacle_cuboids()
+    tmodel = sc.target_model()
     goal = np.asarray(sc.target.goal_m, dtype=float)
-    av = sc.agent_vehicle
+    mission = mission_of(sc)
 
     root = np.random.SeedSequence(sc.seed)
     target_ss, agents_ss = root.spawn(2)
@@ -138,24 +104,21 @@ def run_experiment(sc: ScenarioIn, progress: ProgressFn | None = None) -> Record
     agent_children = agents_ss.spawn(N)
     radar_rngs = [np.random.default_rng(c.spawn(2)[0]) for c in agent_children]
     filter_rngs = [np.random.default_rng(c.spawn(2)[1]) for c in agent_children]
-    filt = GaussianResetFilter(tmodel, Q, Sigma, R, sc.estimation.particles)
+    ids = list(range(1, N + 1))
+    machines = {i: StepMachine(StepConfig(i, lockstep=True, per_solve_budget_s=sc.planner.time_limit_s), mission,
+                               filter_rngs[i - 1]) for i in ids}
+    team = InMemoryTeam(sc.mission, machines, wire_codec=transport == "wire")
+    team.join_all()
 
     mu0 = np.asarray(sc.target.mu0, dtype=float)
     P0 = np.diag(sc.target.P0_diag)
     x = sample_gaussian(mu0, P0, 1, target_rng)[0]
     S = sc.agent_states()
-    fused_mean, fused_cov = mu0.copy(), P0.copy()
-    predicted_control = np.zeros(3)
     target_control = np.zeros(3)
-    applied = np.zeros((N, 3))
-    plans: list[_Plan | None] = [None] * N
-    solved: list[Array | None] = [None] * N  # each agent's last solved controls: the next solve's warm start
     landing_goal: Array | None = None
     landed_step: int | None = None
     jam_history: list[bool] = []
-    degenerate_updates = 0
-    p1_failures = 0
-    cov_floored = 0
+    counts = {"degenerate_filter_updates": 0, "p1_failures": 0, "covariances_floored": 0, "fused_disagreements": 0}
 
     rec_true = np.empty((K, 6))
     rec_est = np.empty((K, 6))
@@ -169,70 +132,31 @@ def run_experiment(sc: ScenarioIn, progress: ProgressFn | None = None) -> Record
     for t in range(K):
         if t > 0:
             x = tmodel.step(x, target_control) + sample_gaussian(np.zeros(6), Q, 1, target_rng)[0]
-            S = amodel.step(S, applied)
         agent_pos = S[:, 0:3]
-        ys = [radar.simulate(x[0:3], agent_pos[j], R, Sigma, radar_rngs[j]) for j in range(N)]
+        reports = {j + 1: _radar_report(j + 1, t, t * dt, radar.simulate(x[0:3], agent_pos[j], R, Sigma, radar_rngs[j]))
+                   for j in range(N)}
+        outcome = team.step(t, t * dt, {i: S[i - 1] for i in ids}, reports)
 
-        # local filters and covariance-intersection fusion
-        if t == 0:
-            local = [(j + 1, *_initial_update(filt, fused_mean, fused_cov, ys[j], agent_pos[j], filter_rngs[j]))
-                     for j in range(N)]
-        else:
-            local = []
-            for j in range(N):
-                r = filt.step(fused_mean, fused_cov, predicted_control, ys[j], agent_pos[j], filter_rngs[j])
-                if r.degenerate:
-                    degenerate_updates += 1
-                    log.warning("t=%d agent %d: degenerate filter update, kept the predicted prior", t, j + 1)
-                local.append((j + 1, r.mean, r.cov))
-        regularised = [(j, m, *regularise_cov(P)) for j, m, P in local]
-        cov_floored += sum(1 for *_, hit in regularised if hit)
-        fused_mean, fused_cov = fuse_chain([(j, m, P) for j, m, P, _ in regularised])
-
-        # target motion model and prediction (eq. state_prediction)
-        if sc.estimation.target_model == "p1":
-            u_pred, ok = _first_control_p1(sc, fused_mean, goal, sc.planner.backend)
-            p1_failures += 0 if ok else 1
-        else:
-            u_pred = np.zeros((T, 3))
-        predicted_control = u_pred[0]
-        pred_means, _ = predict_trajectory(tmodel, fused_mean, fused_cov, u_pred, Q)
-        target_prediction = pred_means[:, 0:3]
-        agent_goal = target_prediction[-1] if sc.planner.agent_goal == "target_prediction" else goal
-
-        # sequential planning (Sec. Distributed Control)
-        new_plans: list[_Plan | None] = [None] * N
         statuses: list[str] = []
-        for j in range(N):
-            peers: dict[int, Array] = {}
-            for i in range(N):
-                if i == j:
-                    continue
-                if i < j and new_plans[i] is not None:
-                    peers[i + 1] = new_plans[i].positions  # type: ignore[union-attr]
-                else:
-                    prev = plans[i]
-                    peers[i + 1] = (prev.shifted(dt) if prev is not None else constant_velocity_plan(S[i], T, dt)).positions
-            problem = P3Problem(
-                model=amodel, horizon=T, v_max=av.v_max_m_s, u_max=av.u_max_n, radius=R, weights=weights,
-                agent_state=S[j], goal=np.asarray(agent_goal, dtype=float), target_prediction=target_prediction,
-                peer_plans=peers, obstacles=obstacles, interference_polytope=sc.planner.interference_polytope,
-            )
-            res = solve_p3(problem, backend=sc.planner.backend, time_limit=sc.planner.time_limit_s,
-                           mip_gap=sc.planner.mip_gap, qp_limit=sc.planner.qp_limit or None,
-                           warm_start=shifted_controls(solved[j], T))
-            solved[j] = res.controls if res.usable else None
-            rec_solve[t, j] = res.solve_time_s
-            if res.usable:
-                new_plans[j] = _Plan(np.asarray(res.positions), np.asarray(res.velocities), np.asarray(res.controls))
-                statuses.append(res.status)
-            else:
-                log.warning("t=%d agent %d: P3 %s (%s); flying the previous plan", t, j + 1, res.status, res.message)
-                prev = plans[j]
-                new_plans[j] = prev.shifted(dt) if prev is not None else constant_velocity_plan(S[j], T, dt)
-                statuses.append(f"fallback:{res.status}")
-        plans = new_plans
-        applied = np.array([p.controls[0] for p in plans])  # type: ignore[union-attr]
+        for i in ids:
+            o = outcome[i]
+            if o.adopted is None or o.done is None or o.done.record is None:
+                raise RuntimeError(f"step {t}: agent {i} finished without a plan ({o.dropped[-3:]})")
+            rec = o.done.record
+            plan = o.adopted.plan
+            counts["degenerate_filter_updates"] += bool(rec.get("degenerate"))
+            counts["covariances_floored"] += bool(rec.get("cov_floored"))
+            counts["p1_failures"] += rec.get("motion_model") == "cv"
+            rec_plans[t, i - 1] = np.asarray(plan.positions_enu)
+            rec_solve[t, i - 1] = plan.solve_time_s if plan.solve_status in ("optimal", "time_limit") else np.nan
+            status = plan.solve_status
+            statuses.append(status if status in ("optimal", "time_limit") else f"fallback:{status}")
+        fused = [machines[i].fused for i in ids]
+        counts["fused_disagreements"] += sum(not (np.array_equal(f[0], fused[0][0]) and np.array_equal(f[1], fused[0][1]))
+                                             for f in fused[1:])
+        fused_mean, fused_cov = fused[0]
+        prediction = machines[1].prediction
+        assert prediction is not None
 
         # the target's own controller and fail-safe
         jam_history.append(bool(detections_sphere(x[0:3], agent_pos, R).any()))
@@ -241,21 +165,22 @@ def run_experiment(sc: ScenarioIn, progress: ProgressFn | None = None) -> Record
             landed_step = t
             landing_goal = np.array([x[0], x[1], sc.area.min[2]])
             log.info("t=%d: target jammed for %d steps, fail-safe auto-land", t, k_fs)
-        u_target, ok = _first_control_p1(sc, x, goal if landing_goal is None else landing_goal, sc.planner.backend)
-        p1_failures += 0 if ok else 1
-        target_control = u_target[0]
+        target_control, ok = _target_control(sc, x, goal if landing_goal is None else landing_goal)
+        counts["p1_failures"] += not ok
 
         rec_true[t], rec_est[t] = x, fused_mean
         rec_std[t] = np.sqrt(np.clip(np.diag(fused_cov), 0.0, None))
-        rec_pred[t] = target_prediction
+        rec_pred[t] = prediction
         rec_agents[t] = S
-        rec_plans[t] = np.stack([p.positions for p in plans])  # type: ignore[union-attr]
         rec_status.append(statuses)
+        # ideal vehicles: each agent is where its adopted plan puts it one step later
+        S = np.array([np.concatenate([outcome[i].adopted.plan.positions_enu[0],  # type: ignore[union-attr]
+                                      outcome[i].adopted.plan.velocities_enu[0]]) for i in ids], dtype=float)  # type: ignore[union-attr]
         if progress is not None:
             progress(t + 1, K)
 
     return Recording(
-        mission=sc.mission, dt_s=dt, horizon=T, agent_ids=list(range(1, N + 1)), radius_m=R,
+        mission=sc.mission, dt_s=dt, horizon=T, agent_ids=ids, radius_m=R,
         goal_m=goal, goal_size_m=np.asarray(sc.target.goal_size_m, dtype=float),
         area_min_m=np.asarray(sc.area.min, dtype=float), area_max_m=np.asarray(sc.area.max, dtype=float),
         obstacles=[(list(o.min), list(o.max)) for o in sc.obstacles],
@@ -265,8 +190,7 @@ def run_experiment(sc: ScenarioIn, progress: ProgressFn | None = None) -> Record
         meta={
             "seed": sc.seed, "weights": sc.planner.weights.model_dump(), "agent_goal": sc.planner.agent_goal,
             "target_model": sc.estimation.target_model, "interference_polytope": sc.planner.interference_polytope,
-            "backend": sc.planner.backend, "particles": sc.estimation.particles,
-            "degenerate_filter_updates": degenerate_updates, "p1_failures": p1_failures,
-            "covariances_floored": cov_floored,
+            "backend": sc.planner.backend, "particles": sc.estimation.particles, "transport": transport,
+            "messages": team.messages, **counts,
         },
     )

@@ -1,0 +1,16 @@
+"""One agent's step as a sans-I/O state machine, and what drives it without a network.
+
+- `machine.StepMachine`: the step protocol (ticks, radar, peers, liveliness, slots, solves,
+  fallbacks, commands) → actions;
+- `admission.PeerStore`: which peers' messages are usable (replay, staleness, spoofing,
+  step window, conflicts, plausibility);
+- `events`: the machine's typed inputs and actions;
+- `wire`: publications as Zenoh key + payload, payloads back as inputs;
+- `team.InMemoryTeam`: N machines over an in-memory transport (the experiment runner, tests).
+"""
+from companion.step.events import (Action, Adopt, Dropped, Joined, Left, Publish, Received, Solve, Solved, StepDone,
+                                   StepInput, Tick, Wake, WaitUntil)
+from companion.step.machine import Phase, StepConfig, StepMachine
+
+__all__ = ["Action", "Adopt", "Dropped", "Joined", "Left", "Phase", "Publish", "Received", "Solve", "Solved",
+           "StepConfig", "StepDone", "StepInput", "StepMachine", "Tick", "Wake", "WaitUntil"]

@@ -1,0 +1,490 @@
+"""One agent's planning step as a sans-I/O state machine (ARCHITECTURE "One planning step", steps 2–6).
+
+Inputs (`companion.step.events`): a tick per step, radar reports, peers' estimates and plans,
+liveliness join/leave, solver answers, wake-ups; operator commands through `command`. Answers
+are actions: publish, solve, adopt a plan, step done, wait until a deadline. The numerics are
+`companion.pipeline`'s; the machine decides only what happens when. Phases of one step:
+
+| phase     | waits for                                     | until (lock-step / real time)            | then                     |
+|-----------|-----------------------------------------------|------------------------------------------|--------------------------|
+| RADAR     | this step's radar report                      | peer_wait_s / fuse_window/4              | filter, publish estimate |
+| ESTIMATES | estimates of every live peer                  | peer_wait_s / fuse_window/2              | fuse, Solve(P1)          |
+| PREDICT   | the P1 answer                                 | time_limit+grace / budget+grace          | predict, slot schedule   |
+| PLANS     | this step's plans of live smaller ids         | peer_wait_s·(1+slot) / slot opens        | Solve(P3) with peers'    |
+|           |                                               |                                          | plans or predicted plans |
+| SOLVE     | the P3 answer                                 | time_limit+grace / slot deadline+grace   | plan, or shifted, or hold|
+
+A peer that leaves (liveliness) is not waited for; one that is late for its slot is planned
+around with its predicted plan (`slots.predicted_plan`); a solve that fails or overruns leaves
+the previous plan shifted, or a hold plan when there is none (the safety supervisor then holds,
+and after `hold_timeout_s` takes the fault action). A tick that comes while a step runs waits
+for it (only the newest waiting tick is kept: a late agent skips steps, it does not queue them).
+"""
+from __future__ import annotations
+
+import enum
+import logging
+from dataclasses import dataclass, field, replace
+from typing import Any
+
+import numpy as np
+
+from companion import pipeline, plausibility, schema
+from companion.core.estimation.particle_filter import GaussianResetFilter
+from companion.core.planning.p3 import Weights
+from companion.mission import AgentConfigIn, MissionIn
+from companion.safety import SafetyDecision, SafetyInputs, SafetySupervisor
+from companion.slots import Slot, constant_velocity_plan, predicted_plan, schedule
+from companion.step.admission import PeerStore
+from companion.step.events import (Action, Adopt, Dropped, Joined, Left, Publish, Received, Solve, Solved, StepDone,
+                                   StepInput, Tick, Wake, WaitUntil)
+
+Array = pipeline.Array
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class StepConfig:
+    """The per-drone settings the step protocol needs (from `AgentConfigIn`, or the experiment runner's)."""
+
+    agent_id: int
+    lockstep: bool = True  # someone (the bridge, the runner) waits for the team: waits bounded by peer_wait_s
+    radar_per_step: bool = True  # radar reports carry the step (the simulated radar); False: newest fresh report
+    peer_wait_s: float = 2.0
+    fuse_window_s: float = 0.3
+    per_solve_budget_s: float = 0.5
+    solver_grace_s: float = 0.5  # past a solve's time limit, how long the machine still waits for its answer
+
+    @classmethod
+    def of(cls, cfg: AgentConfigIn) -> "StepConfig":
+        sim = cfg.clock == "sim"
+        return cls(cfg.agent_id, lockstep=sim and cfg.lockstep, radar_per_step=sim, peer_wait_s=cfg.peer_wait_s,
+                   fuse_window_s=cfg.fuse_window_s, per_solve_budget_s=cfg.per_solve_budget_s)
+
+
+class Phase(str, enum.Enum):
+    RADAR = "radar"
+    ESTIMATES = "estimates"
+    PREDICT = "predict"
+    PLANS = "plans"
+    SOLVE = "solve"
+
+
+@dataclass
+class _Step:
+    """The step in progress."""
+
+    step: int
+    t: float
+    start: float  # `now` at the tick
+    state: Array
+    phase: Phase = Phase.RADAR
+    mark: float = 0.0  # `now` when the phase began
+    deadline: float = 0.0
+    peers: tuple[int, ...] = ()  # live peers at the step's start: the team of this step
+    y: Array | None = None
+    local: tuple[Array, Array] | None = None
+    prediction: Array | None = None  # (T, 3) predicted target positions
+    slot: Slot | None = None
+    request_id: int = 0
+    late_peers: int = 0
+    record: dict[str, Any] = field(default_factory=dict)
+
+
+class StepMachine:
+    """The step protocol of agent `cfg.agent_id`; `handle(input)` → actions. Never reads a clock."""
+
+    def __init__(self, cfg: StepConfig, mission: MissionIn, rng: np.random.Generator) -> None:
+        self.cfg, self.mission, self.id = cfg, mission, cfg.agent_id
+        self.dt = mission.dt_s
+        self.tm = replace(mission.target_knowledge(), motion=mission.estimation.target_model)
+        self.ps = mission.planner_settings()
+        self.filter = GaussianResetFilter(mission.target_model(), np.diag(mission.target.Q_diag),
+                                          np.diag(mission.radar.Sigma_diag), mission.radar.range_m,
+                                          mission.estimation.particles)
+        self.rng = rng
+        self.safety = SafetySupervisor(mission.safety_limits(), mission.safety_timeouts())
+        self.bounds = plausibility.Bounds(tuple(mission.area.min), tuple(mission.area.max),  # type: ignore[arg-type]
+                                          mission.agent_vehicle.v_max_m_s)
+        self.store = PeerStore(self.id, self.bounds)
+        self.live: set[int] = set()
+        self.dropped: dict[str, int] = {}  # refused input by reason (Status.zenoh_rejected counts them)
+        # estimation state: the last fused Gaussian and the controls it predicts (eq. state_prediction)
+        self.fused = (np.asarray(mission.target.mu0, float), np.diag(mission.target.P0_diag))
+        self.predicted_control = np.zeros(3)
+        self.motion_model = "p1"
+        self.prediction: Array | None = None  # the last step's predicted target positions (T, 3)
+        self.tracking = False  # a tracking step ran: the prior is the fused estimate, not N(μ0, P0)
+        # times on the mission clock, for the safety supervisor (None: never)
+        self.fused_time: float | None = None
+        self.last_peer_time: float | None = None
+        self.my_plan: schema.Plan | None = None
+        self.my_plan_time: float | None = None
+        self.my_controls: Array | None = None  # the last solved plan's controls (warm start of the next solve)
+        self.solver_failed = False
+        self.last_tick: int | None = None  # newest step ticked
+        self.last_step: int | None = None  # newest step finished
+        self._radar_latest: tuple[schema.SimRadar, float] | None = None  # radar_per_step False: report, arrival
+        self._cur: _Step | None = None
+        self._pending: Tick | None = None
+        self._next_request = 0
+
+    # ------------------------------------------------------------------ inputs
+    def handle(self, inp: StepInput) -> list[Action]:
+        out: list[Action] = []
+        if isinstance(inp, Tick):
+            self._on_tick(inp, out)
+        elif isinstance(inp, Received):
+            self._on_received(inp, out)
+        elif isinstance(inp, Joined):
+            if inp.agent_id != self.id:
+                self.live.add(inp.agent_id)
+                self.last_peer_time = self._mission_now(inp.now)
+        elif isinstance(inp, Left):
+            if inp.agent_id in self.live:
+                self.live.discard(inp.agent_id)
+                self._event(out, inp.now, "info", f"agent {inp.agent_id} left the team", "warning")
+        elif isinstance(inp, Solved):
+            self._on_solved(inp, out)
+        elif not isinstance(inp, Wake):
+            raise TypeError(f"not a step input: {type(inp).__name__}")
+        self._advance(inp.now, out)
+        return out
+
+    def command(self, cmd: schema.Command, now: float) -> tuple[bool, str, list[Action]]:
+        """An operator command (set_goal, set_weights, or a safety command); (accepted, reason, actions)."""
+        out: list[Action] = []
+        if cmd.command == "set_goal":
+            if cmd.goal_enu is None:
+                return False, "set_goal needs goal_enu", out
+            if (why := plausibility.goal_problem(cmd.goal_enu, self.bounds)) is not None:
+                return False, why, out
+            self.tm = replace(self.tm, goal=np.asarray(cmd.goal_enu, float))
+            self._event(out, now, "info", f"goal set to {list(cmd.goal_enu)}")
+            return True, "ok", out
+        if cmd.command == "set_weights":
+            if cmd.weights is None:
+                return False, "set_weights needs weights", out
+            if (why := plausibility.weights_problem(cmd.weights)) is not None:
+                return False, why, out
+            self.ps = replace(self.ps, weights=Weights(cmd.weights.w1, cmd.weights.w2, cmd.weights.w3))
+            self._event(out, now, "info", f"weights set to {cmd.weights.model_dump()}")
+            return True, "ok", out
+        ok, reason = self.safety.command(cmd.command, self._mission_now(now))
+        if ok:
+            self._event(out, now, "safety", f"operator {cmd.command}", "warning")
+        return ok, reason, out
+
+    def supervise(self, now: float, position_enu_m: Array, heartbeat_time: float | None) -> SafetyDecision:
+        """One pass of the safety supervisor over the step's state (`now` on the mission clock)."""
+        plan_v = None if self.my_plan is None else np.asarray(self.my_plan.velocities_enu[0])
+        return self.safety.update(SafetyInputs(
+            now=now, position_enu_m=position_enu_m, plan_velocity_enu_m_s=plan_v, plan_time=self.my_plan_time,
+            estimate_time=self.fused_time, last_peer_message_time=self.last_peer_time,
+            expects_peers=bool(self.live) or self.last_peer_time is not None, last_heartbeat_time=heartbeat_time,
+            solver_failed=self.solver_failed))
+
+    @property
+    def busy(self) -> bool:
+        return self._cur is not None
+
+    @property
+    def phase(self) -> Phase | None:
+        return None if self._cur is None else self._cur.phase
+
+    # ------------------------------------------------------------------ helpers
+    def _mission_now(self, now: float) -> float:
+        """Mission time of `now`: the wait clock is the mission clock, except in lock-step (wall seconds while
+        simulated time stands at the step's time)."""
+        if not self.cfg.lockstep:
+            return now
+        return self._cur.t if self._cur is not None else (self.my_plan_time or 0.0)
+
+    def _stamp(self, now: float, t: float) -> dict[str, Any]:
+        return {"sender": str(self.id), "time_pertaining": max(0.0, t), "time_sent": max(0.0, self._mission_now(now))}
+
+    def _event(self, out: list[Action], now: float, category: str, text: str, severity: str = "info",
+               step: int | None = None) -> None:
+        log.log(logging.WARNING if severity in ("warning", "error", "critical") else logging.INFO,
+                "agent %d event %s: %s", self.id, category, text)
+        t = self._mission_now(now)
+        out.append(Publish("event", schema.Event(**self._stamp(now, t), category=category,  # type: ignore[arg-type]
+                                                 severity=severity, text=text[:1000], step=step)))
+
+    def _drop(self, out: list[Action], reason: str, key: str) -> None:
+        head = reason.split(":")[0][:60]
+        self.dropped[head] = self.dropped.get(head, 0) + 1
+        out.append(Dropped(reason, key))
+
+    def _current_step(self) -> int | None:
+        return self.last_tick
+
+    # ------------------------------------------------------------------ handlers
+    def _on_tick(self, tick: Tick, out: list[Action]) -> None:
+        if self.last_tick is not None and tick.step <= self.last_tick:
+            self._drop(out, f"replayed step: clock {tick.step} after {self.last_tick}", "tick")
+            return
+        if self._pending is not None and tick.step <= self._pending.step:
+            self._drop(out, f"replayed step: clock {tick.step} after {self._pending.step}", "tick")
+            return
+        if self._cur is not None:
+            self._pending = tick  # runs when the current step is done; an older waiting tick is skipped
+            return
+        self._start(tick, out)
+
+    def _start(self, tick: Tick, out: list[Action]) -> None:
+        self.last_tick = tick.step
+        if tick.state_enu is None:
+            self._event(out, tick.now, "error", "no position from the autopilot yet", "warning", tick.step)
+            out.append(StepDone(tick.step, 0.0, None))
+            return
+        state = np.asarray(tick.state_enu, float)
+        if tick.t < self.mission.start_s - 1e-9:  # before the mission: hold where we are
+            T = self.ps.horizon
+            plan = schema.Plan(**self._stamp(tick.now, tick.t), step=tick.step,
+                               positions_enu=tuple(map(tuple, np.tile(state[0:3], (T, 1)))),
+                               velocities_enu=tuple(map(tuple, np.zeros((T, 3)))), solve_status="hold", solve_time_s=0.0)
+            out.append(Publish("plan", plan))
+            out.append(Adopt(tick.step, plan, None))
+            self.my_plan, self.my_plan_time, self.fused_time = plan, tick.t, tick.t
+            self.last_step = tick.step
+            out.append(StepDone(tick.step, 0.0, None))
+            return
+        cur = _Step(tick.step, tick.t, tick.now, state, peers=tuple(sorted(self.live)))
+        cur.mark = tick.now
+        cur.deadline = tick.now + (self.cfg.peer_wait_s if self.cfg.lockstep else self.cfg.fuse_window_s / 4)
+        cur.record = {"step": tick.step, "t": tick.t}
+        self._cur = cur
+
+    def _on_received(self, r: Received, out: list[Action]) -> None:
+        msg = r.msg
+        if isinstance(msg, schema.SimRadar) and not self.cfg.radar_per_step:
+            self._radar_latest = (msg, r.now)
+            return
+        current = self._current_step()
+        if isinstance(msg, schema.SimRadar) and self._cur is None and current is not None:
+            current += 1  # between steps the next step's report may come before its tick
+        v = self.store.admit(msg, current)
+        if not v.accepted:
+            self._drop(out, v.reason, r.key)
+            if v.conflict:
+                self._event(out, r.now, "error", v.reason, "warning", getattr(msg, "step", None))
+            return
+        sid = getattr(msg, "sender_agent_id", None)
+        if sid is not None and sid in self.live:  # only team members (liveliness token) count as a peer link
+            self.last_peer_time = self._mission_now(r.now)
+
+    def _on_solved(self, s: Solved, out: list[Action]) -> None:
+        cur = self._cur
+        if cur is None or s.request_id != cur.request_id or cur.phase not in (Phase.PREDICT, Phase.SOLVE):
+            self._drop(out, f"late solve: answer {s.request_id} after its deadline", "solver")
+            return
+        cur.record["solve_s" if cur.phase is Phase.SOLVE else "predict_s"] = s.now - cur.mark
+        try:
+            if cur.phase is Phase.PREDICT:
+                self._predicted(cur, s.now, s.result if s.error is None else None, s.error, out)
+            else:
+                self._planned(cur, s.now, s.result, s.error, out)
+        except (ValueError, np.linalg.LinAlgError) as exc:
+            self._fail(cur, s.now, exc, out)
+
+    # ------------------------------------------------------------------ the step's progress
+    def _advance(self, now: float, out: list[Action]) -> None:
+        """Move the step in progress on as far as its inputs (or the passing of its deadlines) allow."""
+        while True:
+            cur = self._cur
+            if cur is None:
+                if self._pending is None:
+                    return
+                tick, self._pending = self._pending, None
+                self._start(replace(tick, now=max(tick.now, now)), out)
+                continue
+            phase = cur.phase
+            try:
+                if phase is Phase.RADAR:
+                    if self.cfg.radar_per_step and cur.step not in self.store.radar and now < cur.deadline:
+                        break
+                    self._estimate(cur, now, out)
+                elif phase is Phase.ESTIMATES:
+                    if now < cur.deadline and not all(self.store.settled("estimate", cur.step, i)
+                                                      for i in cur.peers if i in self.live):
+                        break
+                    self._fuse(cur, now, out)
+                elif phase is Phase.PLANS:
+                    assert cur.slot is not None
+                    if now < cur.deadline and not all(self.store.settled("plan", cur.step, i)
+                                                      for i in cur.slot.earlier if i in self.live):
+                        break
+                    self._solve_p3(cur, now, out)
+                else:  # PREDICT, SOLVE: the answer comes as Solved
+                    if now < cur.deadline:
+                        break
+                    self._drop(out, f"solver timeout: {phase.value} of step {cur.step}", "solver")
+                    if phase is Phase.PREDICT:
+                        self._predicted(cur, now, None, "solver timeout", out)
+                    else:
+                        self._planned(cur, now, None, "solver timeout", out)
+            except (ValueError, np.linalg.LinAlgError) as exc:
+                self._fail(cur, now, exc, out)
+            if self._cur is cur and cur.phase is phase:
+                break  # waiting for a solve answer
+        if self._cur is not None:
+            out.append(WaitUntil(self._cur.deadline))
+
+    def _enter(self, cur: _Step, phase: Phase, now: float, deadline: float) -> None:
+        cur.phase, cur.mark, cur.deadline = phase, now, deadline
+
+    def _estimate(self, cur: _Step, now: float, out: list[Action]) -> None:
+        """Step 3: the particle filter, then publish our estimate (step 4's input for the team)."""
+        cur.record["radar_wait_s"] = now - cur.mark
+        if self.cfg.radar_per_step:
+            r = self.store.radar.pop(cur.step, None)
+        else:
+            latest, self._radar_latest = self._radar_latest, None
+            r = latest[0] if latest is not None and now - latest[1] <= self.dt else None
+        y = None if r is None or not r.detected or r.measurement is None else np.asarray(r.measurement, float)
+        cur.y = y
+        pos = cur.state[0:3]
+        if self.tracking:
+            res = pipeline.local_estimate(self.filter, *self.fused, self.predicted_control, y, pos, self.rng)
+        else:
+            res = pipeline.initial_estimate(self.filter, *self.fused, y, pos, self.rng)
+        self.tracking = True
+        if res.degenerate:
+            self._event(out, now, "error", "particle filter degenerate: kept the predicted prior", "warning", cur.step)
+        cov, floored = pipeline.floor_cov(res.cov)
+        cur.local = (res.mean, cov)
+        cur.record.update(detected=y is not None, degenerate=res.degenerate, cov_floored=floored)
+        out.append(Publish("estimate", schema.Estimate(
+            **self._stamp(now, cur.t), step=cur.step, mean_enu=tuple(res.mean), covariance_enu=tuple(map(tuple, cov)),
+            detected=y is not None, motion_model="p1" if self.motion_model == "p1" else "cv",
+            degenerate=res.degenerate)))
+        if y is not None:
+            self._event(out, now, "detection", "target detected", step=cur.step)
+        wait = self.cfg.peer_wait_s if self.cfg.lockstep else max(0.0, cur.start + self.cfg.fuse_window_s / 2 - now)
+        self._enter(cur, Phase.ESTIMATES, now, now + wait)
+
+    def _fuse(self, cur: _Step, now: float, out: list[Action]) -> None:
+        """Step 4: covariance intersection over our estimate and the team's of this step; then ask for P1."""
+        cur.record["fuse_wait_s"] = now - cur.mark
+        assert cur.local is not None
+        ests: dict[int, tuple[Array, Array]] = {self.id: cur.local}
+        for i, e in self.store.estimates.get(cur.step, {}).items():
+            if i in cur.peers:  # a sender without a liveliness token is not a member of the team
+                ests[i] = (np.asarray(e.mean_enu), np.asarray(e.covariance_enu))
+        self.fused = pipeline.fuse(ests)
+        self.fused_time = cur.t
+        cur.record["fused"] = sorted(ests)
+        self._next_request += 1
+        cur.request_id = self._next_request
+        limit = self.mission.planner.time_limit_s if self.cfg.lockstep else self.cfg.per_solve_budget_s
+        deadline = now + limit + self.cfg.solver_grace_s
+        self._enter(cur, Phase.PREDICT, now, deadline)
+        out.append(Solve(cur.request_id, pipeline.P1Request(self.tm, self.fused[0], self.ps.horizon,
+                                                            self.cfg.per_solve_budget_s), deadline))
+
+    def _predicted(self, cur: _Step, now: float, answer: Any, error: str | None, out: list[Action]) -> None:
+        """Step 5: the target's predicted trajectory; then the slot schedule and the wait for earlier plans."""
+        T = self.ps.horizon
+        if error is not None or answer is None:
+            self._event(out, now, "error", f"P1 prediction: {error}; near-constant-velocity model", "warning", cur.step)
+            controls, model = np.zeros((T, 3)), "cv"
+        else:
+            controls, model = answer
+        controls = np.asarray(controls, float)
+        self.predicted_control, self.motion_model = controls[0], model
+        means, _ = pipeline.predict_target(self.tm, *self.fused, controls, model)
+        cur.prediction = self.prediction = means[:, 0:3]
+        cur.record["motion_model"] = model
+        slot = schedule(cur.peers, self.id, cur.t, self.dt, self.cfg.per_solve_budget_s, fuse_s=self.cfg.fuse_window_s)
+        cur.slot = slot
+        if self.cfg.lockstep:
+            deadline = now + self.cfg.peer_wait_s * (1 + slot.index)
+        else:
+            deadline = cur.start + (slot.opens - cur.t)
+        self._enter(cur, Phase.PLANS, now, deadline)
+
+    def _peer_plans(self, cur: _Step) -> dict[int, Array]:
+        """This step's plans of earlier agents; for later (and late earlier) ones their last plan shifted."""
+        T = self.ps.horizon
+        peers: dict[int, Array] = {}
+        cur.late_peers = 0
+        for i in cur.peers:
+            p = self.store.plan(cur.step, i) if i < self.id else None
+            if p is not None and len(p.positions_enu) == T:
+                peers[i] = np.asarray(p.positions_enu, float)
+                continue
+            cur.late_peers += i < self.id
+            last = self.store.last_plan.get(i)
+            if last is None or len(last.positions_enu) != T or last.step > cur.step:
+                continue
+            pos, vel = np.asarray(last.positions_enu, float), np.asarray(last.velocities_enu, float)
+            for _ in range(max(1, cur.step - last.step)):
+                pos, vel = predicted_plan(pos, vel, self.dt)
+            peers[i] = pos
+        return peers
+
+    def _solve_p3(self, cur: _Step, now: float, out: list[Action]) -> None:
+        """Step 6: P3 with the peers' plans (ARCHITECTURE: sequential planning)."""
+        assert cur.prediction is not None and cur.slot is not None
+        cur.record["plan_wait_s"] = now - cur.mark
+        peers = self._peer_plans(cur)
+        limit = self.mission.planner.time_limit_s if self.cfg.lockstep else cur.slot.budget_s
+        if self.cfg.lockstep:
+            deadline = now + limit + self.cfg.solver_grace_s
+        else:
+            deadline = max(now, cur.start + (cur.slot.deadline - cur.t)) + self.cfg.solver_grace_s
+        self._next_request += 1
+        cur.request_id = self._next_request
+        self._enter(cur, Phase.SOLVE, now, deadline)
+        out.append(Solve(cur.request_id, pipeline.P3Request(
+            self.ps, cur.state, cur.prediction, self.tm.goal, peers, limit,
+            pipeline.shifted_controls(self.my_controls, self.ps.horizon)), deadline))
+
+    def _planned(self, cur: _Step, now: float, result: Any, error: str | None, out: list[Action]) -> None:
+        """The P3 answer, or the fallback: the previous plan shifted, else hold (ARCHITECTURE "One planning step")."""
+        T = self.ps.horizon
+        usable = error is None and result is not None and result.usable
+        why = error if error is not None else f"P3 {result.status} ({result.message[:200]})" if result is not None else ""
+        if usable:
+            positions, velocities, status = np.asarray(result.positions), np.asarray(result.velocities), result.status
+            self.my_controls = np.asarray(result.controls, float)
+            self.solver_failed = False
+        else:
+            self.my_controls = None
+            if self.my_plan is not None and len(self.my_plan.positions_enu) == T:
+                positions, velocities = predicted_plan(np.asarray(self.my_plan.positions_enu),
+                                                       np.asarray(self.my_plan.velocities_enu), self.dt)
+                status = "shifted"
+                self._event(out, now, "error", f"{why}: flying the shifted previous plan", "warning", cur.step)
+            else:
+                positions, velocities = constant_velocity_plan(np.concatenate([cur.state[0:3], np.zeros(3)]), T, self.dt)
+                status = "hold"
+                self.solver_failed = True
+                self._event(out, now, "error", f"{why}: holding", "error", cur.step)
+        solve_time = float(result.solve_time_s) if result is not None else 0.0
+        plan = schema.Plan(**self._stamp(now, cur.t), step=cur.step, positions_enu=tuple(map(tuple, positions)),
+                           velocities_enu=tuple(map(tuple, velocities)), solve_status=status,
+                           solve_time_s=solve_time, predicted=status == "shifted")
+        out.append(Publish("plan", plan))
+        out.append(Adopt(cur.step, plan, self.my_controls if usable else None))
+        self.my_plan, self.my_plan_time = plan, cur.t
+        cur.record.update(status=status, solver_s=solve_time, peers=list(cur.peers), late_peers=cur.late_peers,
+                          objective=result.objective if usable else None)
+        self._finish(cur, now, out, cur.record)
+
+    def _fail(self, cur: _Step, now: float, exc: Exception, out: list[Action]) -> None:
+        self.solver_failed = True
+        log.exception("agent %d step %d failed", self.id, cur.step)
+        self._event(out, now, "error", f"step {cur.step} failed: {exc}", "error", cur.step)
+        self._finish(cur, now, out, None)
+
+    def _finish(self, cur: _Step, now: float, out: list[Action], record: dict[str, Any] | None) -> None:
+        duration = now - cur.start
+        if record is not None:
+            record["duration_s"] = duration
+        self.store.forget_before(cur.step)
+        self.last_step = cur.step
+        self._cur = None
+        out.append(StepDone(cur.step, duration, record))
+
