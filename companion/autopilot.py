@@ -120,13 +120,10 @@ class AutopilotLink:
         self._thread: threading.Thread | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
         self._pending: dict[int, asyncio.Future[CommandResult]] = {}
-        self.statustexts: asyncio.Queue[str] | None = None
-        self.setpoints_sent = 0
 
     # ---------------------------------------------------------------- lifecycle
     def start(self, loop: asyncio.AbstractEventLoop) -> None:
         self._loop = loop
-        self.statustexts = asyncio.Queue(maxsize=100)
         self._thread = threading.Thread(target=self._reader, name=f"mavlink-{self.url}", daemon=True)
         self._thread.start()
 
@@ -203,7 +200,7 @@ class AutopilotLink:
         elif t == "COMMAND_ACK":
             self._resolve(msg.command, msg.result == M.MAV_RESULT_ACCEPTED, _result_name(M, msg.result))
         elif t == "STATUSTEXT":
-            self._to_loop(self._put_text, msg.text)
+            log.info("autopilot STATUSTEXT: %s", str(msg.text)[:200])
 
     def _to_loop(self, fn: Callable[..., None], *args: Any) -> None:
         if self._loop is not None and not self._loop.is_closed():
@@ -211,10 +208,6 @@ class AutopilotLink:
                 self._loop.call_soon_threadsafe(fn, *args)
             except RuntimeError:
                 pass
-
-    def _put_text(self, text: str) -> None:
-        if self.statustexts is not None and not self.statustexts.full():
-            self.statustexts.put_nowait(str(text))
 
     def _resolve(self, command: int, accepted: bool, reason: str) -> None:
         def done() -> None:
@@ -242,7 +235,6 @@ class AutopilotLink:
         t_ms = int(self.clock() * 1000) & 0xFFFFFFFF
         self._send("set_position_target_local_ned_send", t_ms, self.target_system, 1, M.MAV_FRAME_LOCAL_NED,
                    VELOCITY_ONLY_MASK, 0, 0, 0, float(vn[0]), float(vn[1]), float(vn[2]), 0, 0, 0, 0, 0)
-        self.setpoints_sent += 1
 
     async def command(self, name: str, argument: float | str | None = None, timeout_s: float = 1.5) -> CommandResult:
         """arm | disarm | takeoff (rel. alt m) | set_mode (name) | land | rtl; waits for the COMMAND_ACK."""

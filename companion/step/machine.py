@@ -253,7 +253,7 @@ class StepMachine:
         cur = _Step(tick.step, tick.t, tick.now, state, peers=tuple(sorted(self.live)))
         cur.mark = tick.now
         cur.deadline = tick.now + (self.cfg.peer_wait_s if self.cfg.lockstep else self.cfg.fuse_window_s / 4)
-        cur.record = {"step": tick.step, "t": tick.t}
+        cur.record = {"step": tick.step, "t": tick.t, "state_enu": [round(float(v), 3) for v in state]}
         self._cur = cur
 
     def _on_received(self, r: Received, out: list[Action]) -> None:

@@ -308,3 +308,16 @@ def test_zero_input_ablation_keeps_the_drag_and_the_cv_fallback_drops_it() -> No
     assert zero[-1, 3] < 10.0 * 0.9 and cv[-1, 3] == pytest.approx(10.0)
     _, z_cov = pipeline.predict_target(tm, mean, cov, np.zeros((3, 3)), "zero_input")
     assert np.trace(cv_cov[-1]) > np.trace(z_cov[-1])
+
+
+def test_team_goes_on_without_a_vanished_member_at_no_cost_in_time() -> None:
+    machines = {i: machine(i) for i in (1, 2, 3)}
+    team = InMemoryTeam("unit", machines)
+    team.join_all()
+    team.step(0, 0.0, {i: state(i) for i in (1, 2, 3)}, {i: radar(i, 0).msg for i in (1, 2, 3)})
+    team.leave(2)
+    out = team.step(1, 1.0, {i: state(i) for i in (1, 3)}, {i: radar(i, 1).msg for i in (1, 3)})
+    assert sorted(out) == [1, 3]
+    assert all(o.done.record["fused"] == [1, 3] and o.done.record["peers"] == [i for i in (1, 3) if i != a]  # type: ignore[union-attr,index]
+               for a, o in out.items())
+    assert team.clock.now() == 0.0
