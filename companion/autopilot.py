@@ -33,6 +33,14 @@ log = logging.getLogger(__name__)
 MAV_COMP_ID_ONBOARD_COMPUTER = 191
 #: SET_POSITION_TARGET_LOCAL_NED type mask: use vx, vy, vz only (ignore position, acceleration, yaw, yaw rate)
 VELOCITY_ONLY_MASK = 0b0000_1101_1100_0111
+_POSITION_IGNORE = 0b0000_0000_0000_0111
+_ACCELERATION_IGNORE = 0b0000_0001_1100_0000
+_YAW_IGNORE = 0b0000_1100_0000_0000  # yaw and yaw rate
+
+
+def setpoint_mask(position: bool = False, acceleration: bool = False) -> int:
+    """The type mask of a velocity setpoint with optional position and acceleration (never force, never yaw)."""
+    return _YAW_IGNORE | (0 if position else _POSITION_IGNORE) | (0 if acceleration else _ACCELERATION_IGNORE)
 
 PX4_MODES = {  # (main, sub) -> name
     (1, 0): "manual", (2, 0): "altctl", (3, 0): "posctl", (4, 2): "takeoff", (4, 3): "hold", (4, 4): "mission",
@@ -122,6 +130,8 @@ class AutopilotLink:
         self._pending: dict[int, asyncio.Future[CommandResult]] = {}
         self.statustexts: asyncio.Queue[str] | None = None
         self.setpoints_sent = 0
+        #: the autopilot's LOCAL_POSITION_NED origin in the mission frame, for position setpoints (None: none sent)
+        self.local_origin_enu_m: Array | None = None
 
     # ---------------------------------------------------------------- lifecycle
     def start(self, loop: asyncio.AbstractEventLoop) -> None:
@@ -234,14 +244,33 @@ class AutopilotLink:
 
     def send_velocity_enu(self, velocity_enu_m_s: Array) -> None:
         """One velocity setpoint: SET_POSITION_TARGET_LOCAL_NED, velocity-only mask, MAV_FRAME_LOCAL_NED."""
-        v = np.asarray(velocity_enu_m_s, float)
-        if v.shape != (3,) or not np.all(np.isfinite(v)):
-            raise ValueError(f"refusing non-finite setpoint {v}")
+        self.send_setpoint_enu(velocity_enu_m_s)
+
+    def send_setpoint_enu(self, velocity_enu_m_s: Array, acceleration_enu_m_s2: Array | None = None,
+                          position_enu_m: Array | None = None) -> None:
+        """One SET_POSITION_TARGET_LOCAL_NED: velocity, plus acceleration and position feedforward when given.
+
+        Both PX4 (offboard) and ArduCopter 4.1+ (GUIDED) take velocity + acceleration; the mask says
+        which fields are used (`setpoint_mask`). `position_enu_m` is in the mission frame and goes out
+        in the autopilot's local NED only when `local_origin_enu_m` is set (its LOCAL_POSITION_NED origin).
+        Raises ValueError on a non-finite or misshapen input (nothing is sent).
+        """
+        v = _vec3(velocity_enu_m_s, "velocity")
+        a = None if acceleration_enu_m_s2 is None else _vec3(acceleration_enu_m_s2, "acceleration")
+        p = None if position_enu_m is None else _vec3(position_enu_m, "position")
+        if p is not None:
+            if self.local_origin_enu_m is None:
+                raise ValueError("position setpoint needs local_origin_enu_m (the autopilot's local NED origin)")
+            p = p - self.local_origin_enu_m
         vn = enu_to_ned(v)
+        an = np.zeros(3) if a is None else enu_to_ned(a)
+        pn = np.zeros(3) if p is None else enu_to_ned(p)
         M = self._mavutil.mavlink
         t_ms = int(self.clock() * 1000) & 0xFFFFFFFF
         self._send("set_position_target_local_ned_send", t_ms, self.target_system, 1, M.MAV_FRAME_LOCAL_NED,
-                   VELOCITY_ONLY_MASK, 0, 0, 0, float(vn[0]), float(vn[1]), float(vn[2]), 0, 0, 0, 0, 0)
+                   setpoint_mask(position=p is not None, acceleration=a is not None),
+                   float(pn[0]), float(pn[1]), float(pn[2]), float(vn[0]), float(vn[1]), float(vn[2]),
+                   float(an[0]), float(an[1]), float(an[2]), 0, 0)
         self.setpoints_sent += 1
 
     async def command(self, name: str, argument: float | str | None = None, timeout_s: float = 1.5) -> CommandResult:
@@ -292,6 +321,13 @@ class AutopilotLink:
             self._pending.pop(cmd, None)
             return CommandResult(name, False, "no COMMAND_ACK")
         return CommandResult(name, res.accepted, res.reason)
+
+
+def _vec3(x: Array, name: str) -> Array:
+    v = np.asarray(x, float)
+    if v.shape != (3,) or not np.all(np.isfinite(v)):
+        raise ValueError(f"refusing non-finite {name} setpoint {v}")
+    return v
 
 
 def read_signing_key(path: str) -> bytes:

@@ -42,6 +42,7 @@ _ACC_BITS = (M.POSITION_TARGET_TYPEMASK_AX_IGNORE | M.POSITION_TARGET_TYPEMASK_A
              | M.POSITION_TARGET_TYPEMASK_AZ_IGNORE)
 MAX_SETPOINT_SPEED_M_S = 100.0
 MAX_SETPOINT_DISTANCE_M = 1.0e5
+MAX_SETPOINT_ACCEL_M_S2 = 100.0
 #: Telemetry periods (s of simulation time); SET_MESSAGE_INTERVAL may change them.
 DEFAULT_PERIODS: dict[int, float] = {
     M.MAVLINK_MSG_ID_HEARTBEAT: 1.0, M.MAVLINK_MSG_ID_SYS_STATUS: 1.0,
@@ -323,17 +324,22 @@ class MavlinkEndpoint:
         mask = msg.type_mask
         use_vel = not mask & _VEL_BITS
         use_pos = not mask & _POS_BITS
-        if (mask & _VEL_BITS and mask & _VEL_BITS != _VEL_BITS) or (mask & _POS_BITS and mask & _POS_BITS != _POS_BITS) \
-                or (mask & _ACC_BITS) != _ACC_BITS or not (use_vel or use_pos):
+        use_acc = not mask & _ACC_BITS
+        partial = any(mask & bits and mask & bits != bits for bits in (_VEL_BITS, _POS_BITS, _ACC_BITS))
+        # neither PX4 nor ArduCopter takes a force setpoint (FORCE_SET with acceleration used)
+        force = use_acc and mask & M.POSITION_TARGET_TYPEMASK_FORCE_SET
+        if partial or force or not (use_vel or use_pos or use_acc):
             self.rejected["bad_setpoint_mask"] += 1
             return
         vel = np.array([msg.vx, msg.vy, msg.vz]) if use_vel else None
         pos = np.array([msg.x, msg.y, msg.z]) if use_pos else None
+        acc = np.array([msg.afx, msg.afy, msg.afz]) if use_acc else None
         if (vel is not None and not (np.all(np.isfinite(vel)) and np.linalg.norm(vel) <= MAX_SETPOINT_SPEED_M_S)) or \
-                (pos is not None and not (np.all(np.isfinite(pos)) and np.linalg.norm(pos) <= MAX_SETPOINT_DISTANCE_M)):
+                (pos is not None and not (np.all(np.isfinite(pos)) and np.linalg.norm(pos) <= MAX_SETPOINT_DISTANCE_M)) or \
+                (acc is not None and not (np.all(np.isfinite(acc)) and np.linalg.norm(acc) <= MAX_SETPOINT_ACCEL_M_S2)):
             self.rejected["bad_setpoint_value"] += 1
             return
-        if not self.vehicle.setpoint(now, vel, pos).accepted:
+        if not self.vehicle.setpoint(now, vel, pos, acc).accepted:
             self.rejected["setpoint_refused"] += 1
 
     def _param_request_list(self, link: str, msg: Any, now: float) -> None:

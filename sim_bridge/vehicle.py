@@ -10,7 +10,10 @@ LOCAL_POSITION_NED); the bridge places homes in the mission frame.
 
 Physics (per :meth:`Vehicle.advance`): the velocity follows the commanded
 velocity through a first-order lag (time constant ``tau_s``) with an
-acceleration limit, horizontal and vertical speed limits; a disarmed vehicle in
+acceleration limit, horizontal and vertical speed limits. Offboard/guided
+setpoints take position, velocity and acceleration feedforward as PX4 and
+ArduCopter 4.1+ do: v̇ = (v_sp + K(p_sp − p) − v)/τ + a_ff, which with the
+feedforward held over a tick is the same lag toward v_sp + K(p_sp − p) + τ a_ff; a disarmed vehicle in
 the air falls under gravity; the ground is at down = 0 (contact stops it, a hard
 touchdown is reported). Battery drains while armed.
 """
@@ -177,6 +180,7 @@ class _Setpoint:
     t: float
     velocity_ned: Array | None
     position_ned: Array | None
+    acceleration_ned: Array | None = None
 
 
 @dataclass
@@ -329,15 +333,23 @@ class Vehicle:
         self._enter(Mode.RTL, now)
         return Result.ok()
 
-    def setpoint(self, now: float, velocity_ned: Array | None, position_ned: Array | None) -> Result:
-        """SET_POSITION_TARGET_LOCAL_NED content, already checked finite and in frame by the endpoint."""
-        if velocity_ned is None and position_ned is None:
-            return self._deny("setpoint has neither velocity nor position")
+    def setpoint(self, now: float, velocity_ned: Array | None, position_ned: Array | None,
+                 acceleration_ned: Array | None = None) -> Result:
+        """SET_POSITION_TARGET_LOCAL_NED content, already checked finite and in frame by the endpoint.
+
+        Any of position, velocity and acceleration (feedforward), as both flavours take them.
+        """
+        if velocity_ned is None and position_ned is None and acceleration_ned is None:
+            return self._deny("setpoint has neither position, velocity nor acceleration")
         if self.config.flavour is Flavour.ARDUPILOT and self.mode is not Mode.GUIDED:
             return Result.denied("setpoint ignored: not in GUIDED")
+        if self.config.flavour is Flavour.ARDUPILOT and velocity_ned is None and position_ned is not None \
+                and acceleration_ned is not None:  # ArduCopter's GUIDED has no position + acceleration target
+            return Result.denied("setpoint ignored: position with acceleration needs a velocity")
         v = None if velocity_ned is None else _clip_velocity(np.asarray(velocity_ned, float), self.config)
         p = None if position_ned is None else np.asarray(position_ned, float)
-        self._setpoint = _Setpoint(now, v, p)
+        a = None if acceleration_ned is None else _clip_acceleration(np.asarray(acceleration_ned, float), self.config)
+        self._setpoint = _Setpoint(now, v, p, a)
         return Result.ok()
 
     def client_heartbeat(self, now: float) -> None:
@@ -437,10 +449,15 @@ class Vehicle:
         if m in (Mode.OFFBOARD, Mode.GUIDED):
             sp = self._setpoint
             if sp is not None and (m is Mode.OFFBOARD or t - sp.t <= cfg.guided_timeout_s):
-                if sp.velocity_ned is not None:
+                if sp.velocity_ned is not None or sp.acceleration_ned is not None:
                     if m is Mode.GUIDED and not self.flying:
                         return np.zeros(3)  # ArduCopter needs a takeoff first
-                    return sp.velocity_ned
+                    v = sp.velocity_ned if sp.velocity_ned is not None else self.velocity_ned
+                    if sp.position_ned is not None:  # position error feedback on top of the velocity feedforward
+                        v = v + (sp.position_ned - self.position_ned) * cfg.hold_gain_1_s
+                    if sp.acceleration_ned is not None:
+                        v = v + cfg.tau_s * sp.acceleration_ned
+                    return v
                 target = sp.position_ned if sp.position_ned is not None else self._hold_ned
                 return self._goto(target, cfg.v_max_h_m_s)
             return self._hold()
@@ -474,8 +491,8 @@ class Vehicle:
             self.landed = Landed.LANDING
         if self.mode is Mode.OFFBOARD or self.mode is Mode.GUIDED:
             sp = self._setpoint
-            if self.mode is Mode.GUIDED and sp is not None and sp.velocity_ned is not None \
-                    and t - sp.t > cfg.guided_timeout_s:
+            if self.mode is Mode.GUIDED and sp is not None and t - sp.t > cfg.guided_timeout_s \
+                    and (sp.velocity_ned is not None or sp.acceleration_ned is not None):
                 self._braking = True
                 self._setpoint = None  # stop, then hold where stopped
         # auto-disarm
@@ -527,6 +544,11 @@ class Vehicle:
             self._enter(Mode.RTL, t)
         elif action == "land":
             self._enter(Mode.LAND, t)
+
+
+def _clip_acceleration(a: Array, cfg: VehicleConfig) -> Array:
+    n = float(np.linalg.norm(a))
+    return a * (cfg.a_max_m_s2 / n) if n > cfg.a_max_m_s2 else a
 
 
 def _clip_velocity(v: Array, cfg: VehicleConfig) -> Array:

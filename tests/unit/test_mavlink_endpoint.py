@@ -154,7 +154,9 @@ def _airborne(ep: MavlinkEndpoint, c: Client) -> float:
     (float("inf"), 0, 0, VEL_MASK, M.MAV_FRAME_LOCAL_NED, "bad_setpoint_value"),
     (1e6, 0, 0, VEL_MASK, M.MAV_FRAME_LOCAL_NED, "bad_setpoint_value"),
     (5, 0, 0, VEL_MASK, M.MAV_FRAME_BODY_NED, "bad_setpoint_frame"),
-    (5, 0, 0, 0, M.MAV_FRAME_LOCAL_NED, "bad_setpoint_mask"),  # acceleration used
+    (5, 0, 0, (VEL_MASK & ~0b1_1100_0000) | 0b10_0000_0000, M.MAV_FRAME_LOCAL_NED, "bad_setpoint_mask"),  # force
+    (5, 0, 0, VEL_MASK & ~0b0_0100_0000, M.MAV_FRAME_LOCAL_NED, "bad_setpoint_mask"),  # ax used, ay, az ignored
+    (5, 0, 0, 0b1111_1111_1111, M.MAV_FRAME_LOCAL_NED, "bad_setpoint_mask"),  # nothing used
     (5, 0, 0, VEL_MASK | 0b1000, M.MAV_FRAME_LOCAL_NED, "bad_setpoint_mask"),  # vx ignored, vy used
 ])
 def test_hostile_setpoints_never_move(vx: float, vy: float, vz: float, mask: int, frame: int, reason: str) -> None:
@@ -240,3 +242,45 @@ def test_signing_required_and_rejections_counted() -> None:
     checker.signing.secret_key = KEY
     checker.signing.timestamp = ts
     assert {checker.decode(bytearray(f)).get_type() for f in frames} >= {"HEARTBEAT", "STATUSTEXT"}
+
+
+def test_companion_velocity_acceleration_setpoint_over_real_udp() -> None:
+    """AutopilotLink.send_setpoint_enu -> a real UDP datagram -> the endpoint: velocity + acceleration in NED."""
+    import socket
+
+    from companion.autopilot import VELOCITY_ONLY_MASK, AutopilotLink, setpoint_mask
+    from companion.frames import enu_to_ned
+    from tests.mavlink_helpers import free_udp_port
+
+    ep, c = make(Flavour.ARDUPILOT), Client()
+    t = _airborne(ep, c)
+    port = free_udp_port()
+    rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    rx.bind(("127.0.0.1", port))
+    rx.settimeout(5.0)
+    link = AutopilotLink(f"udpout:127.0.0.1:{port}", ORIGIN, lambda: t, system_id=1, flavour="ardupilot",
+                         target_system=3)
+    try:
+        v_enu, a_enu = np.array([3.0, -1.0, 0.5]), np.array([1.0, 2.0, -0.5])
+        link.send_setpoint_enu(v_enu, a_enu)
+        data, _ = rx.recvfrom(1024)
+        msg = decode_all([("api", data)])[0]
+        assert msg.type_mask == setpoint_mask(acceleration=True) and msg.type_mask & 0b111 == 0b111
+        ep.on_datagram("api", data, t)
+        sp = ep.vehicle._setpoint
+        assert sp is not None and sp.position_ned is None
+        np.testing.assert_allclose(sp.velocity_ned, enu_to_ned(v_enu), atol=1e-5)
+        np.testing.assert_allclose(sp.acceleration_ned, enu_to_ned(a_enu), atol=1e-5)
+        link.send_velocity_enu(v_enu)  # the velocity-only path is unchanged
+        data, _ = rx.recvfrom(1024)
+        assert decode_all([("api", data)])[0].type_mask == VELOCITY_ONLY_MASK
+        ep.on_datagram("api", data, t + 0.05)
+        assert ep.vehicle._setpoint.acceleration_ned is None
+        with pytest.raises(ValueError, match="acceleration"):
+            link.send_setpoint_enu(v_enu, np.array([np.nan, 0.0, 0.0]))
+        with pytest.raises(ValueError, match="local_origin_enu_m"):
+            link.send_setpoint_enu(v_enu, position_enu_m=np.zeros(3))
+        assert not sum(ep.rejected.values())
+    finally:
+        link.close()
+        rx.close()

@@ -196,3 +196,47 @@ def test_guided_ground_setpoints_do_not_move() -> None:
     v.setpoint(0.0, np.array([3.0, 0, -2.0]), None)
     fly(v, 0.0, 2.0)
     assert np.allclose(v.position_ned, 0.0) and v.landed is Landed.ON_GROUND
+
+
+@pytest.mark.parametrize("flavour", [Flavour.PX4, Flavour.ARDUPILOT])
+def test_acceleration_feedforward_removes_the_velocity_loops_lag(flavour: Flavour) -> None:
+    """A velocity ramp with its acceleration fed forward is followed without the lag τ·a of velocity only."""
+    lags = {}
+    for ff in (False, True):
+        v, t = airborne(flavour, tau_s=0.4)
+        if flavour is Flavour.PX4:
+            v.setpoint(t, np.zeros(3), None)
+            assert v.set_mode(t, Mode.OFFBOARD).accepted
+        a = np.array([2.0, 0.0, 0.0])
+        t0 = t
+        while t < t0 + 2.0 - 1e-9:
+            t = round(t + 0.05, 9)
+            v_sp = a * (t - t0)
+            assert v.setpoint(t, v_sp, None, a if ff else None).accepted
+            v.advance(t)
+        lags[ff] = float(v_sp[0] - v.velocity_ned[0])
+    assert lags[False] > 0.5 * 0.4 * 2.0  # velocity only: behind by about τ·a
+    assert abs(lags[True]) < 0.1 * lags[False]
+
+
+def test_ardupilot_refuses_position_with_acceleration_without_velocity_px4_takes_it() -> None:
+    apm, t = airborne(Flavour.ARDUPILOT)
+    r = apm.setpoint(t, None, np.array([0.0, 0.0, -10.0]), np.array([1.0, 0.0, 0.0]))
+    assert not r.accepted and "velocity" in r.reason
+    px4, t = airborne(Flavour.PX4)
+    assert px4.setpoint(t, None, np.array([0.0, 0.0, -10.0]), np.array([1.0, 0.0, 0.0])).accepted
+    assert not px4.setpoint(t, None, None, None).accepted
+
+
+def test_acceleration_only_setpoint_accelerates_and_is_clipped_to_a_max() -> None:
+    v, t = airborne(Flavour.PX4, a_max_m_s2=4.0)
+    v.setpoint(t, np.zeros(3), None)
+    assert v.set_mode(t, Mode.OFFBOARD).accepted
+    v0 = v.velocity_ned.copy()
+    t = fly(v, t, t + 0.5)  # keeps streaming nothing new: the last setpoint (zero velocity) holds
+    for _ in range(10):
+        t = round(t + 0.05, 9)
+        assert v.setpoint(t, None, None, np.array([50.0, 0.0, 0.0])).accepted
+        v.advance(t)
+    dv = v.velocity_ned[0] - v0[0]
+    assert 0.5 * 4.0 * 0.5 < dv <= 4.0 * 0.5 + 1e-6  # at most a_max for 0.5 s

@@ -1,0 +1,173 @@
+"""A linear MPC over the vehicle's closed velocity loop, built once as a CasADi parametric QP.
+
+Model (per axis, the autopilot's velocity loop as the emulated vehicles implement it,
+sim_bridge/vehicle.py): the velocity follows the commanded velocity u through a first-order
+lag of time constant τ, v̇ = (u − v)/τ, under an acceleration limit. Over a stage of length
+h with u held, exactly: v⁺ = u + (v − u)e, p⁺ = p + h u + τ(1 − e)(v − u), e = exp(−h/τ).
+
+QP over the N commands u_0..u_{N−1} (3 each) and one slack s ≥ 0:
+    min Σ_i w_i‖p_{i+1} − r_i‖² + w_v‖v_{i+1} − ṙ_i‖² + w_du‖u_i − u_{i−1}‖² + ρ(s + s²)
+    s.t. the acceleration (v_{i+1} − v_i)/h inside the limit (horizontal octagon, vertical box),
+         u inside the speed limits (horizontal octagon, vertical box, the supervisor's per-axis v_max),
+         lo − s ≤ p_{i+1} ≤ hi + s  (geofence with margin, floor, one face of each near keep-out box).
+The states are eliminated (condensed), so the QP is dense and small; its matrices depend on the
+parameters (x_0, references, stage weights, u_{−1}) and its bounds change per solve: compiled
+once per model, numbers changed per solve (STYLE 6). Positions are soft (s), so a vehicle that
+starts outside its box still gets a solution that heads back in.
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+Array = NDArray[np.float64]
+_C8 = math.cos(math.pi / 8)  # an octagon inscribed in a circle of radius R has its faces at R cos(π/8)
+
+
+@dataclass(frozen=True)
+class LoopModel:
+    """The autopilot's closed velocity loop as the tracker models it (per flavour, configurable per agent)."""
+
+    tau_s: float = 0.3
+    a_max_m_s2: float = 8.0
+    v_max_h_m_s: float = 20.0
+    v_max_up_m_s: float = 5.0
+    v_max_down_m_s: float = 3.0
+    #: share of a_max the vertical axis may use; the horizontal octagon gets the rest of the norm
+    a_vertical_share: float = 0.3
+
+    def __post_init__(self) -> None:
+        for name in ("tau_s", "a_max_m_s2", "v_max_h_m_s", "v_max_up_m_s", "v_max_down_m_s"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"{name} must be positive and finite, got {v}")
+        if not 0.0 < self.a_vertical_share < 1.0:
+            raise ValueError(f"a_vertical_share must be in (0, 1), got {self.a_vertical_share}")
+
+
+@dataclass(frozen=True)
+class MpcWeights:
+    position: float = 0.1  # on the profile between the boundaries
+    knot: float = 300.0  # on the planned positions at the step boundaries
+    velocity: float = 0.05
+    smooth: float = 0.01  # on u_i − u_{i−1}
+    slack: float = 1e4
+
+
+@dataclass(frozen=True)
+class MpcSolution:
+    """One solve. `ok` False: `status` says why and the arrays are None."""
+
+    ok: bool
+    status: str
+    solve_time_s: float
+    commands: Array | None = None  # (N, 3) velocity commands
+    positions: Array | None = None  # (N, 3) predicted p_1..p_N
+    velocities: Array | None = None  # (N, 3) predicted v_1..v_N
+    slack_m: float = 0.0
+
+
+class VelocityLoopMpc:
+    """Build once (`__init__`, tens of ms), solve many (`solve`)."""
+
+    def __init__(self, model: LoopModel, horizon: int = 15, stage_s: float = 0.1,
+                 weights: MpcWeights = MpcWeights(), qp_solver: str = "qpoases") -> None:
+        import casadi as ca  # not in the lean install unless it earns its place: see docs/tracker.md
+
+        if horizon < 2 or not stage_s > 0:
+            raise ValueError(f"horizon must be >= 2 and stage_s positive, got {horizon}, {stage_s}")
+        self.model, self.N, self.h, self.weights, self.qp_solver = model, horizon, stage_s, weights, qp_solver
+        N, h, tau = horizon, stage_s, model.tau_s
+        e = math.exp(-h / tau)
+        U = ca.SX.sym("u", 3, N)
+        s = ca.SX.sym("s")
+        x0 = ca.SX.sym("x0", 6)
+        rp = ca.SX.sym("rp", 3, N)
+        rv = ca.SX.sym("rv", 3, N)
+        w = ca.SX.sym("w", N)
+        u_prev = ca.SX.sym("u_prev", 3)
+        p, v = x0[0:3], x0[3:6]
+        f = weights.slack * (s + s * s)
+        acc, pos, udiag = [], [], []
+        last = u_prev
+        for i in range(N):
+            u = U[:, i]
+            v_next = u + (v - u) * e
+            p = p + h * u + tau * (1 - e) * (v - u)
+            a = (v_next - v) / h
+            v = v_next
+            d = p - rp[:, i]
+            dv = v - rv[:, i]
+            du = u - last
+            f += w[i] * ca.dot(d, d) + weights.velocity * ca.dot(dv, dv) + weights.smooth * ca.dot(du, du)
+            last = u
+            acc.append(ca.vertcat(a[0], a[1], (a[0] + a[1]) / math.sqrt(2), (a[0] - a[1]) / math.sqrt(2), a[2]))
+            udiag.append(ca.vertcat((u[0] + u[1]) / math.sqrt(2), (u[0] - u[1]) / math.sqrt(2)))
+            pos.append(ca.vertcat(p + s, p - s))
+        g = ca.vertcat(*acc, *udiag, *pos)
+        x = ca.vertcat(ca.vec(U), s)
+        par = ca.vertcat(x0, ca.vec(rp), ca.vec(rv), w, u_prev)
+        opts: dict[str, Any] = {"error_on_fail": False}
+        if qp_solver == "qpoases":
+            opts.update(printLevel="none", sparse=False, enableRegularisation=True)
+        elif qp_solver == "osqp":
+            opts.update(osqp={"verbose": False, "eps_abs": 1e-5, "eps_rel": 1e-5, "polish": True}, warm_start_primal=True)
+        self._solver = ca.qpsol("tracker_mpc", qp_solver, {"x": x, "p": par, "f": f, "g": g}, opts)
+        # predicted states as a function of (x, p), for the result and the feedforward
+        states = []
+        p, v = x0[0:3], x0[3:6]
+        for i in range(N):
+            u = U[:, i]
+            v_next = u + (v - u) * e
+            p = p + h * u + tau * (1 - e) * (v - u)
+            v = v_next
+            states.append(ca.vertcat(p, v))
+        self._predict = ca.Function("predict", [x, par], [ca.horzcat(*states)])
+        # constant bounds
+        ah = model.a_max_m_s2 * math.sqrt(1.0 - model.a_vertical_share**2) * _C8
+        az = model.a_max_m_s2 * model.a_vertical_share
+        a_hi = np.tile([ah, ah, ah, ah, az], N)
+        vh = model.v_max_h_m_s * _C8
+        self._lbg_acc, self._ubg_acc = -a_hi, a_hi
+        self._udiag = np.full(2 * N, vh)
+        self._vh = vh
+        self._x0_guess = np.zeros(3 * N + 1)
+
+    def solve(self, state: Array, ref_positions: Array, ref_velocities: Array, stage_weights: Array,
+              u_prev: Array, box_lo: Array, box_hi: Array, v_max_axis_m_s: float) -> MpcSolution:
+        """One solve from `state` [p, v] (6,); references (N, 3) at the stage ends; box (3,) each."""
+        N = self.N
+        m = self.model
+        par = np.concatenate([np.asarray(state, float), np.asarray(ref_positions, float).T.ravel(order="F"),
+                              np.asarray(ref_velocities, float).T.ravel(order="F"), np.asarray(stage_weights, float),
+                              np.asarray(u_prev, float)])
+        vx = min(self._vh, v_max_axis_m_s)
+        lbu = np.tile([-vx, -vx, -min(m.v_max_down_m_s, v_max_axis_m_s)], N)
+        ubu = np.tile([vx, vx, min(m.v_max_up_m_s, v_max_axis_m_s)], N)
+        lbx = np.concatenate([lbu, [0.0]])
+        ubx = np.concatenate([ubu, [np.inf]])
+        lo, hi = np.asarray(box_lo, float), np.asarray(box_hi, float)
+        inf3 = np.full(3, np.inf)
+        lbg = np.concatenate([self._lbg_acc, -self._udiag, *([np.concatenate([lo, -inf3])] * N)])
+        ubg = np.concatenate([self._ubg_acc, self._udiag, *([np.concatenate([inf3, hi])] * N)])
+        t0 = time.perf_counter()
+        try:
+            out = self._solver(x0=self._x0_guess, p=par, lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg)
+        except RuntimeError as exc:  # casadi raises on a malformed call or a solver crash
+            return MpcSolution(False, f"solver error: {str(exc).splitlines()[0][:200]}", time.perf_counter() - t0)
+        dt = time.perf_counter() - t0
+        stats = self._solver.stats()
+        if not stats.get("success", False):
+            return MpcSolution(False, f"{self.qp_solver}: {stats.get('return_status', 'failed')}", dt)
+        x = np.asarray(out["x"], float).ravel()
+        if not np.all(np.isfinite(x)):
+            return MpcSolution(False, f"{self.qp_solver}: non-finite solution", dt)
+        self._x0_guess = x
+        states = np.asarray(self._predict(x, par), float)  # (6, N)
+        U = x[:3 * N].reshape(N, 3)
+        return MpcSolution(True, "optimal", dt, U, states[0:3].T.copy(), states[3:6].T.copy(), float(x[-1]))
