@@ -56,7 +56,7 @@ class MpcWeights:
     knot: float = 300.0  # on the planned positions at the step boundaries
     velocity: float = 0.05
     smooth: float = 0.01  # on u_i − u_{i−1}
-    slack: float = 1e4
+    slack: float = 1e6  # per metre outside the box (linear and squared): above any tracking gradient
 
 
 @dataclass(frozen=True)

@@ -96,6 +96,8 @@ class PlanTracker:
             self._mpc = VelocityLoopMpc(config.model, config.horizon, config.stage_s, config.weights, config.qp_solver)
         except ImportError as exc:  # the lean install without casadi: every setpoint is the hold fallback
             self.unavailable = f"casadi not installed ({exc})"
+        except RuntimeError as exc:  # casadi without the QP plugin asked for
+            self.unavailable = f"no QP solver {config.qp_solver!r}: {str(exc).splitlines()[0][:200]}"
 
     # ------------------------------------------------------------------ plans
     def adopt(self, t_plan: float, dt_s: float, start_state: Array, positions: Array,

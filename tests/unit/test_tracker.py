@@ -1,0 +1,160 @@
+"""The plan tracker (companion.tracking) against the emulated vehicle's velocity loop (sim_bridge.vehicle).
+
+The closed loops are the bench's (`companion.bench.tracker.fly`): the real `Vehicle`, PX4
+offboard, stepped in process at 20 Hz over a seeded plan sequence, every setpoint through the
+safety supervisor's clamp. The tracker's timer is a fake (0 s per solve) so a loaded machine's
+overrun cannot change the outcome; overruns are tested on their own.
+"""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+pytest.importorskip("casadi")
+
+from companion.bench.tracker import FlightSpec, fly  # noqa: E402
+from companion.safety import SafetyLimits  # noqa: E402
+from companion.tracking import LoopModel, PlanProfile, PlanTracker, TrackerConfig, TrackerLimits  # noqa: E402
+
+SEEDS = (1, 2, 3)
+
+
+def tracker(spec: FlightSpec, tau_model_s: float = 0.3, **kw: object) -> PlanTracker:
+    return PlanTracker(TrackerConfig(model=LoopModel(tau_s=tau_model_s), **kw),  # type: ignore[arg-type]
+                       TrackerLimits.from_safety(spec.safety), timer=lambda: 0.0)
+
+
+def test_profile_passes_through_every_planned_position_and_rebases_with_the_agent_model() -> None:
+    rng = np.random.default_rng(0)
+    start = rng.normal(0, 5, 6)
+    ps, vs = rng.normal(0, 20, (5, 3)), rng.normal(0, 5, (5, 3))
+    prof = PlanProfile.from_plan(10.0, 1.0, start, ps, vs)
+    p, v = prof.sample(10.0 + np.arange(6))
+    np.testing.assert_allclose(p, np.vstack([start[:3], ps]), atol=1e-9)
+    np.testing.assert_allclose(v, np.vstack([start[3:], vs]), atol=1e-9)
+    # finite differences of the position agree with the velocity between knots
+    t = np.linspace(10.1, 14.9, 50)
+    (pa, va), (pb, _) = prof.sample(t), prof.sample(t + 1e-6)
+    np.testing.assert_allclose((pb - pa) / 1e-6, va, atol=1e-3)
+    x = rng.normal(0, 5, 6)
+    rb = prof.rebased(2, x)
+    assert rb.t0 == 12.0
+    np.testing.assert_allclose(rb.positions[1], x[:3] + x[3:])  # p_{t+1} = p_t + Δt v_t (eq. agent_dynamics)
+    np.testing.assert_allclose(rb.velocities[1:], vs[2:])
+    with pytest.raises(ValueError, match="non-finite"):
+        PlanProfile.from_plan(0.0, 1.0, start, ps * np.nan, vs)
+
+
+@pytest.mark.parametrize("vehicle_tau_s", [0.3, 0.45])
+def test_tracker_beats_hold_the_next_velocity_at_the_step_boundaries(vehicle_tau_s: float) -> None:
+    """Two lags (one as modelled, one slower than modelled), three seeds, the same plans' generator."""
+    mpc, hold = [], []
+    for seed in SEEDS:
+        spec = FlightSpec(seed=seed, steps=25, vehicle_tau_s=vehicle_tau_s)
+        mpc += fly(spec, "mpc", tracker(spec)).errors_m
+        hold += fly(spec, "hold").errors_m
+    assert len(mpc) == len(hold) == 3 * 24
+    assert np.percentile(mpc, 50) < 0.5 * np.percentile(hold, 50)
+    assert np.percentile(mpc, 95) < 0.5 * np.percentile(hold, 95)
+    assert np.percentile(mpc, 95) < 0.5  # the issue's goal at the step boundaries
+
+
+def test_vehicle_slower_than_modelled_with_feedforward_still_within_limits() -> None:
+    """Lag twice the model's, a lower acceleration limit: the error stays below the baseline's; limits hold."""
+    spec = FlightSpec(seed=7, steps=25, vehicle_tau_s=0.6, vehicle_a_max_m_s2=6.0)
+    for mode in ("mpc", "mpc_ff"):
+        t = tracker(spec)
+        f = fly(spec, mode, t)
+        h = fly(spec, "hold")
+        assert np.percentile(f.errors_m, 95) < np.percentile(h.errors_m, 95)
+        assert np.median(f.errors_m) < 0.6 * np.median(h.errors_m)
+        v = np.asarray(f.velocities_enu)
+        assert np.all(np.abs(v) <= spec.safety.v_max_m_s + 1e-9)
+        a = np.linalg.norm(np.diff(v, axis=0), axis=1) * 20.0
+        assert a.max() <= spec.vehicle_a_max_m_s2 + 1e-6
+        assert f.sources.get("mpc", 0) > 0.95 * sum(f.sources.values())
+
+
+def _straight(spec: FlightSpec, t: PlanTracker, v_plan: np.ndarray, seconds: float) -> np.ndarray:
+    """Fly a plan of constant velocity `v_plan`, replanned every step from the vehicle; positions at 20 Hz."""
+    from sim_bridge.vehicle import Flavour, Mode, Vehicle, VehicleConfig
+
+    veh = Vehicle(VehicleConfig(Flavour.PX4))
+    veh.start_airborne(spec.start_enu_m[2])
+    veh.setpoint(0.0, np.zeros(3), None)
+    veh.set_mode(0.0, Mode.OFFBOARD)
+    out = []
+    for n in range(round(seconds * 20)):
+        now = n / 20
+        x = np.concatenate([[veh.position_ned[1], veh.position_ned[0], -veh.position_ned[2]],
+                            [veh.velocity_ned[1], veh.velocity_ned[0], -veh.velocity_ned[2]]])
+        if n % 20 == 0:
+            k = np.arange(1, 6)[:, None]
+            t.adopt(now, 1.0, x, x[:3] + k * v_plan, np.tile(v_plan, (5, 1)))
+        sp = t.setpoint(now, x)
+        assert sp is not None and sp.source == "mpc", sp
+        assert np.all(np.abs(sp.velocity_enu_m_s) <= t.limits.v_max_m_s + 1e-6)
+        v = sp.velocity_enu_m_s
+        veh.setpoint(now, np.array([v[1], v[0], -v[2]]), None)
+        veh.advance(now + 0.05)
+        out.append(x[:3])
+    return np.array(out)
+
+
+def test_geofence_floor_and_keepout_constrain_a_plan_that_would_cross_them() -> None:
+    safety = SafetyLimits(v_max_m_s=10.0, geofence_min_enu_m=(-50.0, -50.0, 0.0), geofence_max_enu_m=(50.0, 50.0, 60.0),
+                          min_altitude_m=20.0, keepouts=(((-10.0, 15.0, 0.0), (10.0, 25.0, 60.0)),))
+    spec = FlightSpec(seed=0, start_enu_m=(0.0, 0.0, 30.0), safety=safety)
+    lim = TrackerLimits.from_safety(safety)
+    assert lim.box_min_enu_m == (-48.0, -48.0, 20.0) and lim.box_max_enu_m == (48.0, 48.0, 58.0)
+    # east into the fence wall and down through the floor
+    p = _straight(spec, PlanTracker(TrackerConfig(), lim, timer=lambda: 0.0), np.array([8.0, 0.0, -3.0]), 12.0)
+    assert p[:, 0].max() <= 48.0 + 0.3 and p[:, 2].min() >= 20.0 - 0.3
+    assert p[-1, 0] > 45.0  # it went as far as allowed
+    # north through the keep-out box (vehicle home is at the mission origin)
+    p = _straight(spec, PlanTracker(TrackerConfig(), lim, timer=lambda: 0.0), np.array([0.0, 6.0, 0.0]), 8.0)
+    inside = np.all((p > np.array([-10.0, 15.0, 0.0])) & (p < np.array([10.0, 25.0, 60.0])), axis=1)
+    assert not inside.any() and p[-1, 1] > 13.0
+
+
+def _adopted(t: PlanTracker) -> PlanTracker:
+    k = np.arange(1, 6)[:, None]
+    t.adopt(0.0, 1.0, np.array([0, 0, 30, 2, 0, 0.0]), np.array([0, 0, 30.0]) + k * [3.0, 0, 0], np.tile([3.0, 0, 0], (5, 1)))
+    return t
+
+
+def test_solver_failure_overrun_and_missing_solver_fall_back_to_the_plans_next_velocity() -> None:
+    lim = TrackerLimits.from_safety(FlightSpec(seed=0).safety)
+    t = _adopted(PlanTracker(TrackerConfig(), lim, timer=lambda: 0.0))
+    ok = t.setpoint(0.0, np.array([0, 0, 30, 2, 0, 0.0]))
+    assert ok is not None and ok.source == "mpc" and ok.acceleration_enu_m_s2 is not None
+    # falling at 9 m/s: no command within the vertical limits decelerates inside the acceleration limit
+    bad = t.setpoint(0.05, np.array([0, 0, 30, 2, 0, -9.0]))
+    assert bad is not None and bad.source == "hold" and "daqp" in bad.reason
+    np.testing.assert_array_equal(bad.velocity_enu_m_s, [3.0, 0.0, 0.0])
+    assert bad.acceleration_enu_m_s2 is None and bad.feedforward_velocity_enu_m_s is None
+    assert t.setpoint(0.1, np.array([0, 0, np.nan, 0, 0, 0])).source == "hold"  # type: ignore[union-attr]
+    clock = iter(np.arange(0.0, 100.0, 0.5))  # every solve "takes" 0.5 s
+    slow = _adopted(PlanTracker(TrackerConfig(budget_s=0.02), lim, timer=lambda: float(next(clock))))
+    s = slow.setpoint(0.0, np.array([0, 0, 30, 2, 0, 0.0]))
+    assert s is not None and s.source == "hold" and s.reason.startswith("overrun")
+    none = _adopted(PlanTracker(TrackerConfig(qp_solver="no_such_solver"), lim))
+    s = none.setpoint(0.0, np.array([0, 0, 30, 2, 0, 0.0]))
+    assert s is not None and s.source == "hold" and "no_such_solver" in s.reason
+    assert PlanTracker(TrackerConfig(), lim).setpoint(0.0, np.zeros(6)) is None  # no plan yet
+
+
+def test_adopt_reports_the_plan_following_error_at_the_boundary() -> None:
+    lim = TrackerLimits.from_safety(FlightSpec(seed=0).safety)
+    t = _adopted(PlanTracker(TrackerConfig(), lim, timer=lambda: 0.0))
+    # the first plan's p_{t+1} is (3, 0, 30); the vehicle is measured 0.4 m east of it at t = 1
+    err = t.adopt(1.0, 1.0, np.array([3.4, 0, 30, 3, 0, 0.0]), np.tile([6.0, 0, 30], (5, 1)), np.zeros((5, 3)))
+    assert err == pytest.approx(0.4)
+    assert t.adopt(7.5, 1.0, np.zeros(6), np.zeros((5, 3)), np.zeros((5, 3))) is None  # not a boundary of the plan
+
+
+def test_deterministic() -> None:
+    spec = FlightSpec(seed=5, steps=8, vehicle_tau_s=0.45)
+    a, b = fly(spec, "mpc_ff", tracker(spec)), fly(spec, "mpc_ff", tracker(spec))
+    assert a.errors_m == b.errors_m
+    np.testing.assert_array_equal(np.asarray(a.positions_enu), np.asarray(b.positions_enu))
