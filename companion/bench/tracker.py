@@ -5,7 +5,8 @@ from the vehicle's state, as the companion does) is flown by the emulated vehicl
 loop (`sim_bridge.vehicle.Vehicle`, PX4 offboard, stepped in process at 20 Hz) three ways in
 the same run: holding the plan's next velocity (the fallback), the tracker's velocity command,
 and the tracker's velocity + acceleration feedforward. Every streamed setpoint passes the
-safety supervisor's clamp. Printed: solve time p50/p99 (wall), CPU per solve, and the
+safety supervisor's clamp. Printed: solve time p50/p99 (wall, every solve that ran), CPU per solve (this process's CPU time
+around `PlanTracker.setpoint`: mean, p99), the fallbacks to hold (solver failure or over budget), and the
 plan-following error ‖p_vehicle(t+1) − p_plan(t+1)‖ p50/p95 at the step boundaries.
 
     python -m companion.bench.tracker [--steps 60] [--seeds 3] [--tau 0.3] [--vehicle-tau 0.3 0.45]
@@ -136,7 +137,7 @@ def fly(spec: FlightSpec, mode: str, tracker: PlanTracker | None = None) -> Flig
                 v_cmd = hold_v
             else:
                 out.sources[sp.source] = out.sources.get(sp.source, 0) + 1
-                if sp.source == "mpc":
+                if sp.solve_time_s > 0:  # a solve ran (kept, failed or over budget)
                     out.solve_s.append(sp.solve_time_s)
                     out.cpu_s.append(cpu)
                 v_cmd = sp.velocity_enu_m_s
@@ -181,16 +182,17 @@ def run_tracker_bench(args: argparse.Namespace) -> int:
                 "err_p50_m": _pct(r.errors_m, 50), "err_p95_m": _pct(r.errors_m, 95), "err_max_m": max(r.errors_m),
                 "solve_p50_ms": 1e3 * _pct(r.solve_s, 50), "solve_p99_ms": 1e3 * _pct(r.solve_s, 99),
                 "cpu_mean_ms": 1e3 * float(np.mean(r.cpu_s)) if r.cpu_s else math.nan,
+                "cpu_p99_ms": 1e3 * _pct(r.cpu_s, 99),
                 "solves": len(r.solve_s), "fallbacks": r.sources.get("hold", 0)})
     if args.json:
         print(json.dumps(rows, indent=1))
         return 0
     print(f"{'veh tau':>7} {'mode':>7} {'err p50':>8} {'err p95':>8} {'err max':>8} {'solve p50':>10} "
-          f"{'solve p99':>10} {'cpu/solve':>10} {'solves':>7} {'fallback':>8}")
+          f"{'solve p99':>10} {'cpu mean':>10} {'cpu p99':>10} {'solves':>7} {'fallback':>8}")
     for r in rows:
         print(f"{r['vehicle_tau_s']:7.2f} {r['mode']:>7} {r['err_p50_m']:8.3f} {r['err_p95_m']:8.3f} "
               f"{r['err_max_m']:8.3f} {r['solve_p50_ms']:8.2f}ms {r['solve_p99_ms']:8.2f}ms "
-              f"{r['cpu_mean_ms']:8.2f}ms {r['solves']:7d} {r['fallbacks']:8d}")
+              f"{r['cpu_mean_ms']:8.2f}ms {r['cpu_p99_ms']:8.2f}ms {r['solves']:7d} {r['fallbacks']:8d}")
     return 0
 
 

@@ -79,6 +79,8 @@ class VelocityLoopMpc:
                  weights: MpcWeights = MpcWeights(), qp_solver: str = "qpoases") -> None:
         import casadi as ca  # not in the lean install unless it earns its place: see docs/tracker.md
 
+        if not ca.has_conic(qp_solver):
+            raise RuntimeError(f"casadi {ca.__version__} has no QP plugin {qp_solver!r}")
         if horizon < 2 or not stage_s > 0:
             raise ValueError(f"horizon must be >= 2 and stage_s positive, got {horizon}, {stage_s}")
         self.model, self.N, self.h, self.weights, self.qp_solver = model, horizon, stage_s, weights, qp_solver
@@ -137,6 +139,9 @@ class VelocityLoopMpc:
         self._udiag = np.full(2 * N, vh)
         self._vh = vh
         self._x0_guess = np.zeros(3 * N + 1)
+        # one solve at build time: the plugin's first call loads and allocates, never inside the stream
+        zeros = np.zeros((N, 3))
+        self.solve(np.zeros(6), zeros, zeros, np.ones(N), np.zeros(3), np.full(3, -1.0), np.full(3, 1.0), 1.0)
 
     def solve(self, state: Array, ref_positions: Array, ref_velocities: Array, stage_weights: Array,
               u_prev: Array, box_lo: Array, box_hi: Array, v_max_axis_m_s: float) -> MpcSolution:

@@ -33,7 +33,7 @@ class TrackerConfig:
     model: LoopModel = field(default_factory=LoopModel)
     horizon: int = 15
     stage_s: float = 0.1
-    budget_s: float = 0.01  # a solve over this (wall time) is discarded: hold the plan's next velocity
+    budget_s: float = 0.025  # a solve over this (wall time; half the 20 Hz period) is discarded: hold v_{t+1}
     weights: MpcWeights = field(default_factory=MpcWeights)
     qp_solver: str = "daqp"
 

@@ -5,7 +5,7 @@ import os
 from pathlib import Path
 
 #: packages of the sim, bench and dev extras (and what they pull in) that the drone never has
-NOT_ON_THE_DRONE = ("matplotlib", "mcap", "lz4", "PIL", "fontTools", "kiwisolver", "gurobipy", "highspy", "casadi",
+NOT_ON_THE_DRONE = ("matplotlib", "mcap", "lz4", "PIL", "fontTools", "kiwisolver", "gurobipy", "highspy",
                     "psutil", "mavsdk", "MAVProxy", "clarabel", "hypothesis", "pytest", "shapely", "pynmeagps",
                     "aiohttp", "playwright")
 SITE = Path(__file__).resolve().parent / "lean_site"

@@ -158,3 +158,26 @@ def test_deterministic() -> None:
     a, b = fly(spec, "mpc_ff", tracker(spec)), fly(spec, "mpc_ff", tracker(spec))
     assert a.errors_m == b.errors_m
     np.testing.assert_array_equal(np.asarray(a.positions_enu), np.asarray(b.positions_enu))
+
+
+def test_tracker_builds_and_solves_in_the_lean_install(tmp_path: object) -> None:
+    """casadi (and its daqp plugin) is a core dependency: the drone's install builds the tracker."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from tests.deploy.lean import NOT_ON_THE_DRONE, lean_env
+
+    log = Path(str(tmp_path)) / "blocked.log"
+    probe = ("import numpy as np\nfrom companion.tracking import PlanTracker, TrackerConfig, TrackerLimits\n"
+             "t = PlanTracker(TrackerConfig(), TrackerLimits(20.0, (-99, -99, 5), (99, 99, 99)), timer=lambda: 0.0)\n"
+             "k = np.arange(1, 6)[:, None]\n"
+             "t.adopt(0.0, 1.0, np.array([0, 0, 30, 1, 0, 0.0]), [0, 0, 30] + k * [1.0, 0, 0], np.tile([1.0, 0, 0], (5, 1)))\n"
+             "s = t.setpoint(0.0, np.array([0, 0, 30, 1, 0, 0.0]))\nprint(s.reason, s.source)\n")
+    root = Path(__file__).resolve().parents[2]
+    res = subprocess.run([sys.executable, "-c", probe], env=lean_env(log), cwd=root, capture_output=True, text=True,
+                         timeout=120)
+    assert res.returncode == 0, res.stderr[-2000:]
+    assert res.stdout.split()[-1] == "mpc", res.stdout
+    assert not log.exists(), log.read_text()
+    assert "casadi" not in NOT_ON_THE_DRONE
