@@ -41,6 +41,9 @@ def test_profile_passes_through_every_planned_position_and_rebases_with_the_agen
     assert rb.t0 == 12.0
     np.testing.assert_allclose(rb.positions[1], x[:3] + x[3:])  # p_{t+1} = p_t + Δt v_t (eq. agent_dynamics)
     np.testing.assert_allclose(rb.velocities[1:], vs[2:])
+    late = prof.rebased(9, x)  # past the plan's last boundary: straight on at its last velocity
+    np.testing.assert_allclose(late.positions[1], x[:3] + x[3:])
+    np.testing.assert_allclose(late.sample(np.array([21.0]))[0][0], x[:3] + x[3:] + vs[-1])
     with pytest.raises(ValueError, match="non-finite"):
         PlanProfile.from_plan(0.0, 1.0, start, ps * np.nan, vs)
 
