@@ -15,6 +15,7 @@ pytest.importorskip("casadi")
 from companion.bench.tracker import FlightSpec, fly  # noqa: E402
 from companion.safety import SafetyLimits  # noqa: E402
 from companion.tracking import LoopModel, PlanProfile, PlanTracker, TrackerConfig, TrackerLimits  # noqa: E402
+from sim_bridge.vehicle import Flavour  # noqa: E402
 
 SEEDS = (1, 2, 3)
 
@@ -62,9 +63,10 @@ def test_tracker_beats_hold_the_next_velocity_at_the_step_boundaries(vehicle_tau
     assert np.percentile(mpc, 95) < 0.5  # the issue's goal at the step boundaries
 
 
-def test_vehicle_slower_than_modelled_with_feedforward_still_within_limits() -> None:
+@pytest.mark.parametrize("flavour", [Flavour.PX4, Flavour.ARDUPILOT])
+def test_vehicle_slower_than_modelled_with_feedforward_still_within_limits(flavour: Flavour) -> None:
     """Lag twice the model's, a lower acceleration limit: the error stays below the baseline's; limits hold."""
-    spec = FlightSpec(seed=7, steps=25, vehicle_tau_s=0.6, vehicle_a_max_m_s2=6.0)
+    spec = FlightSpec(seed=7, steps=25, vehicle_tau_s=0.6, vehicle_a_max_m_s2=6.0, flavour=flavour)
     for mode in ("mpc", "mpc_ff"):
         t = tracker(spec)
         f = fly(spec, mode, t)
@@ -80,7 +82,7 @@ def test_vehicle_slower_than_modelled_with_feedforward_still_within_limits() -> 
 
 def _straight(spec: FlightSpec, t: PlanTracker, v_plan: np.ndarray, seconds: float) -> np.ndarray:
     """Fly a plan of constant velocity `v_plan`, replanned every step from the vehicle; positions at 20 Hz."""
-    from sim_bridge.vehicle import Flavour, Mode, Vehicle, VehicleConfig
+    from sim_bridge.vehicle import Mode, Vehicle, VehicleConfig
 
     veh = Vehicle(VehicleConfig(Flavour.PX4))
     veh.start_airborne(spec.start_enu_m[2])
