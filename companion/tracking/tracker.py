@@ -123,16 +123,16 @@ class PlanTracker:
         return float(np.linalg.norm(np.asarray(position_enu_m, float) - prof.positions[k]))
 
     def hold_velocity(self) -> Array | None:
-        """The fallback: the plan's next velocity v_{t+1}, held for the step."""
-        return None if self.profile is None else self.profile.velocities[1].copy()
+        """The fallback: the adopted plan's next velocity v_{t+1}, held until the next plan (the stream without a tracker)."""
+        return None if self._plan is None else self._plan.velocities[1].copy()
 
     # ------------------------------------------------------------------ setpoints
     def setpoint(self, now: float, state: Array) -> Setpoint | None:
         """The setpoint at `now` from the vehicle's measured `state` [p, v] (6,) in ENU; None without a plan."""
         prof = self.profile
-        if prof is None:
+        hold = self.hold_velocity()
+        if prof is None or hold is None:
             return None
-        hold = prof.velocities[1].copy()
         x = np.asarray(state, float)
         if x.shape != (6,) or not np.all(np.isfinite(x)):
             return self._hold(hold, f"bad state {x!r:.80}")
