@@ -42,6 +42,9 @@ class FlightSpec:
     dt_s: float = 1.0
     horizon: int = 5
     adopt_delay_s: float = 0.3  # the plan is adopted this long after its step starts (fuse + solve)
+    #: the state the companion sees is the autopilot's telemetry (GLOBAL_POSITION_INT at 10 Hz on the emulated
+    #: vehicles), extrapolated to the tick at its velocity; 0.05 = fresh every 20 Hz tick
+    telemetry_period_s: float = 0.05
     vehicle_tau_s: float = 0.3
     vehicle_a_max_m_s2: float = 8.0
     flavour: Flavour = Flavour.PX4
@@ -111,12 +114,17 @@ def fly(spec: FlightSpec, mode: str, tracker: PlanTracker | None = None) -> Flig
     def state_enu() -> Array:
         return np.concatenate([ned_to_enu(veh.position_ned) + offset, ned_to_enu(veh.velocity_ned)])
 
+    telemetry_ticks = max(1, round(spec.telemetry_period_s * RATE_HZ))
+    seen = (0.0, state_enu())
     for n in range(spec.steps * ticks_per_step):
         t = n * tick
-        x = state_enu()
+        truth = state_enu()
+        if n % telemetry_ticks == 0:
+            seen = (t, truth)
+        x = np.concatenate([seen[1][0:3] + (t - seen[0]) * seen[1][3:6], seen[1][3:6]])
         if n % ticks_per_step == 0:  # step boundary: score the plan flown, plan the next from here
             if current is not None and abs(current[0] + spec.dt_s - t) < 1e-9:
-                out.errors_m.append(float(np.linalg.norm(x[0:3] - current[1][0])))
+                out.errors_m.append(float(np.linalg.norm(truth[0:3] - current[1][0])))
             v_goal = np.clip(v_goal + rng.normal(0.0, [spec.agility_m_s, spec.agility_m_s, 0.25 * spec.agility_m_s]), -spec.v_plan_max_m_s,
                              spec.v_plan_max_m_s) * np.array([1.0, 1.0, 0.3])
             ps, vs = plan_from(x, v_goal, spec)
@@ -147,8 +155,8 @@ def fly(spec: FlightSpec, mode: str, tracker: PlanTracker | None = None) -> Flig
         v_safe, clamped = supervisor.constrain(x[0:3], v_cmd)
         veh.setpoint(t, enu_to_ned(v_safe), None, None if clamped else acc_ned)
         veh.advance(t + tick)
-        out.positions_enu.append(x[0:3].copy())
-        out.velocities_enu.append(x[3:6].copy())
+        out.positions_enu.append(truth[0:3].copy())
+        out.velocities_enu.append(truth[3:6].copy())
     return out
 
 
@@ -166,7 +174,8 @@ def run_tracker_bench(args: argparse.Namespace) -> int:
     for vtau in args.vehicle_tau:
         res: dict[str, Flight] = {m: Flight() for m in MODES}
         for seed in range(args.seed, args.seed + args.seeds):
-            spec = FlightSpec(seed=seed, steps=args.steps, vehicle_tau_s=vtau, adopt_delay_s=args.adopt_delay)
+            spec = FlightSpec(seed=seed, steps=args.steps, vehicle_tau_s=vtau, adopt_delay_s=args.adopt_delay,
+                              telemetry_period_s=args.telemetry_period)
             for mode in MODES:
                 f = fly(spec, mode, None if mode == "hold" else tracker_for(spec, args.tau))
                 r = res[mode]
@@ -203,6 +212,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--tau", type=float, default=0.3, help="the tracker's model of the velocity loop's lag (s)")
     p.add_argument("--vehicle-tau", type=float, nargs="+", default=[0.3, 0.45], help="the vehicles' lags (s)")
     p.add_argument("--adopt-delay", type=float, default=0.3, help="plan adopted this long after its step starts (s)")
+    p.add_argument("--telemetry-period", type=float, default=0.05,
+                   help="the state the tracker sees is this old at most, extrapolated (s; 0.1 = 10 Hz telemetry)")
     p.add_argument("--json", action="store_true", help="rows as JSON")
 
 
