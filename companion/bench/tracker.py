@@ -25,7 +25,8 @@ from numpy.typing import NDArray
 from companion.core.models import PointMassModel
 from companion.frames import enu_to_ned, ned_to_enu
 from companion.safety import SafetyLimits, SafetySupervisor
-from companion.tracking import LoopModel, PlanTracker, TrackerConfig, TrackerLimits
+from companion.tracking.mpc import LoopModel
+from companion.tracking.tracker import PlanTracker, TrackerConfig, TrackerLimits
 from sim_bridge.vehicle import Flavour, Mode, Vehicle, VehicleConfig
 
 Array = NDArray[np.float64]

@@ -14,7 +14,9 @@ pytest.importorskip("casadi")
 
 from companion.bench.tracker import FlightSpec, fly  # noqa: E402
 from companion.safety import SafetyLimits  # noqa: E402
-from companion.tracking import LoopModel, PlanProfile, PlanTracker, TrackerConfig, TrackerLimits  # noqa: E402
+from companion.tracking.mpc import LoopModel  # noqa: E402
+from companion.tracking.reference import PlanProfile  # noqa: E402
+from companion.tracking.tracker import PlanTracker, TrackerConfig, TrackerLimits  # noqa: E402
 from sim_bridge.vehicle import Flavour  # noqa: E402
 
 SEEDS = (1, 2, 3)
@@ -174,7 +176,7 @@ def test_tracker_builds_and_solves_in_the_lean_install(tmp_path: object) -> None
     from tests.deploy.lean import NOT_ON_THE_DRONE, lean_env
 
     log = Path(str(tmp_path)) / "blocked.log"
-    probe = ("import numpy as np\nfrom companion.tracking import PlanTracker, TrackerConfig, TrackerLimits\n"
+    probe = ("import numpy as np\nfrom companion.tracking.tracker import PlanTracker, TrackerConfig, TrackerLimits\n"
              "t = PlanTracker(TrackerConfig(), TrackerLimits(20.0, (-99, -99, 5), (99, 99, 99)), timer=lambda: 0.0)\n"
              "k = np.arange(1, 6)[:, None]\n"
              "t.adopt(0.0, 1.0, np.array([0, 0, 30, 1, 0, 0.0]), [0, 0, 30] + k * [1.0, 0, 0], np.tile([1.0, 0, 0], (5, 1)))\n"
