@@ -49,8 +49,9 @@ class Companion:
         self.sim_clock = cfg.clock == "sim"  # steps come from `sim/clock` (SITL), not the wall clock
         self.clock: SimTime | WallClock = WallClock() if not self.sim_clock else \
             SimTime() if cfg.lockstep else SimTime(runs_on=time.monotonic)
-        # the machine's deadlines: wall seconds in lock-step (simulated time stands while the bridge waits)
-        self.wait_clock = MonotonicClock() if self.sim_clock and cfg.lockstep else self.clock
+        # the machine's deadlines: wall seconds from each tick's arrival in SITL (in lock-step simulated time
+        # stands while the bridge waits; in real time it jumps with each `sim/clock`), UNIX time in the field
+        self.wait_clock: MonotonicClock | WallClock = MonotonicClock() if self.sim_clock else WallClock()
         self.origin = mission.geodetic_origin()
         self.machine = StepMachine(StepConfig.of(cfg), mission,
                                    np.random.default_rng(np.random.SeedSequence([cfg.seed, self.id])))
@@ -67,6 +68,7 @@ class Companion:
         self._worker: SolverWorker | None = None
         self._log_file: Any = None
         self._wake: asyncio.TimerHandle | None = None
+        self._solves: set[asyncio.Task[None]] = set()  # running solves (a task without a reference may be collected)
         self._step_marks: dict[str, float] = {}  # the running step's wall marks and shell-side timings
         self._cpu_mark: float | None = None
         self._received_mark = 0
@@ -198,7 +200,9 @@ class Companion:
             if isinstance(a, Publish):
                 self._put(a.topic, a.msg)
             elif isinstance(a, Solve):
-                asyncio.get_running_loop().create_task(self._solve(a))
+                task = asyncio.get_running_loop().create_task(self._solve(a))
+                self._solves.add(task)
+                task.add_done_callback(self._solves.discard)
             elif isinstance(a, Adopt):
                 # the new plan's setpoint goes out before step_done lets a lock-step bridge advance
                 if self.flight is not None:

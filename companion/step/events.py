@@ -1,7 +1,7 @@
 """What goes into the step machine and what comes out (typed, frozen, no I/O).
 
-Inputs carry `now`: seconds on the driver's wait clock (the mission clock in real time,
-wall seconds in lock-step, a fake clock in tests). Actions are what the driver must do:
+Inputs carry `now`: seconds on the driver's wait clock (monotonic wall seconds in SITL, UNIX
+time in the field, a fake clock in tests); the mission time comes with each `Tick`. Actions are what the driver must do:
 publish a message, run a solve and hand back its result, fly an adopted plan, log a
 finished step, wake the machine at a deadline.
 """

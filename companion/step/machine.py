@@ -125,6 +125,7 @@ class StepMachine:
         self.last_tick: int | None = None  # newest step ticked
         self.last_step: int | None = None  # newest step finished
         self._radar_latest: tuple[schema.SimRadar, float] | None = None  # radar_per_step False: report, arrival
+        self._clock_ref: tuple[float, float] | None = None  # (mission time, `now`) of the newest tick started
         self._cur: _Step | None = None
         self._pending: Tick | None = None
         self._next_request = 0
@@ -194,11 +195,13 @@ class StepMachine:
 
     # ------------------------------------------------------------------ helpers
     def _mission_now(self, now: float) -> float:
-        """Mission time of `now`: the wait clock is the mission clock, except in lock-step (wall seconds while
-        simulated time stands at the step's time)."""
-        if not self.cfg.lockstep:
-            return now
-        return self._cur.t if self._cur is not None else (self.my_plan_time or 0.0)
+        """Mission time of `now` (for the safety supervisor's ages and the messages' stamps): the newest tick's
+        time, carried on by the wait clock in real time; in lock-step simulated time stands at the tick's time
+        while the team works. 0 before the first tick."""
+        if self._clock_ref is None:
+            return 0.0
+        t, at = self._clock_ref
+        return t if self.cfg.lockstep else t + max(0.0, now - at)
 
     def _stamp(self, now: float, t: float) -> dict[str, Any]:
         return {"sender": str(self.id), "time_pertaining": max(0.0, t), "time_sent": max(0.0, self._mission_now(now))}
@@ -211,9 +214,11 @@ class StepMachine:
         out.append(Publish("event", schema.Event(**self._stamp(now, t), category=category,  # type: ignore[arg-type]
                                                  severity=severity, text=text[:1000], step=step)))
 
-    def _drop(self, out: list[Action], reason: str, key: str) -> None:
-        head = reason.split(":")[0][:60]
-        self.dropped[head] = self.dropped.get(head, 0) + 1
+    def _drop(self, out: list[Action], reason: str, key: str, count: bool = True) -> None:
+        """A refused input; `count`: a message refused by admission (solver answers are not counted)."""
+        if count:
+            head = reason.split(":")[0][:60]
+            self.dropped[head] = self.dropped.get(head, 0) + 1
         out.append(Dropped(reason, key))
 
     def _current_step(self) -> int | None:
@@ -234,6 +239,7 @@ class StepMachine:
 
     def _start(self, tick: Tick, out: list[Action]) -> None:
         self.last_tick = tick.step
+        self._clock_ref = (tick.t, tick.now)
         if tick.state_enu is None:
             self._event(out, tick.now, "error", "no position from the autopilot yet", "warning", tick.step)
             out.append(StepDone(tick.step, 0.0, None))
@@ -277,7 +283,7 @@ class StepMachine:
     def _on_solved(self, s: Solved, out: list[Action]) -> None:
         cur = self._cur
         if cur is None or s.request_id != cur.request_id or cur.phase not in (Phase.PREDICT, Phase.SOLVE):
-            self._drop(out, f"late solve: answer {s.request_id} after its deadline", "solver")
+            self._drop(out, f"late solve: answer {s.request_id} after its deadline", "solver", count=False)
             return
         cur.record["solve_s" if cur.phase is Phase.SOLVE else "predict_s"] = s.now - cur.mark
         try:
@@ -319,7 +325,7 @@ class StepMachine:
                 else:  # PREDICT, SOLVE: the answer comes as Solved
                     if now < cur.deadline:
                         break
-                    self._drop(out, f"solver timeout: {phase.value} of step {cur.step}", "solver")
+                    self._drop(out, f"solver timeout: {phase.value} of step {cur.step}", "solver", count=False)
                     if phase is Phase.PREDICT:
                         self._predicted(cur, now, None, "solver timeout", out)
                     else:
