@@ -32,7 +32,7 @@ from companion.signing import load_signing_key
 from companion.solver_worker import SolverWorker, WorkerError
 from companion.step import (Action, Adopt, Dropped, Joined, Left, Publish, Received, Solve, Solved, StepConfig,
                             StepDone, StepInput, StepMachine, Tick, Wake, WaitUntil)
-from companion.step.wire import STEP_MESSAGES, decode_sample, publication
+from companion.step.wire import STEP_MESSAGES, decode_sample
 
 log = logging.getLogger(__name__)
 
