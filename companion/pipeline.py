@@ -190,7 +190,7 @@ class P1Request:
 
 @dataclass(frozen=True)
 class P3Request:
-    """Solve P3 for one agent (step 6): `solve` answers a PlanResult."""
+    """Solve P3 for one agent (step 6): `solve` answers a `P3Outcome`."""
 
     ps: PlannerSettings
     own_state: Array
@@ -204,9 +204,30 @@ class P3Request:
 SolveRequest = P1Request | P3Request
 
 
-def solve(request: SolveRequest) -> tuple[Array, str] | PlanResult:
+@dataclass(frozen=True)
+class P3Outcome:
+    """What the step needs of a P3 solve (the one place that reads `PlanResult`): a usable plan or why not."""
+
+    usable: bool
+    status: str
+    message: str
+    solve_time_s: float
+    objective: float | None = None
+    positions: Array | None = None  # (T, 3) t+1..t+T
+    velocities: Array | None = None  # (T, 3)
+    controls: Array | None = None  # (T, 3) v_t..v_{t+T-1}
+
+    @classmethod
+    def of(cls, r: PlanResult) -> "P3Outcome":
+        if not r.usable or r.positions is None or r.velocities is None or r.controls is None:
+            return cls(False, r.status, r.message, float(r.solve_time_s))
+        return cls(True, r.status, r.message, float(r.solve_time_s), r.objective, np.asarray(r.positions, float),
+                   np.asarray(r.velocities, float), np.asarray(r.controls, float))
+
+
+def solve(request: SolveRequest) -> tuple[Array, str] | P3Outcome:
     """Run one solve request (pure, picklable: the companion runs it in its solver process)."""
     if isinstance(request, P1Request):
         return target_controls(request.tm, request.mean, request.horizon, request.time_limit_s)
-    return plan(request.ps, request.own_state, request.target_prediction, request.target_goal, request.peer_plans,
-                request.time_limit_s, request.warm_start)
+    return P3Outcome.of(plan(request.ps, request.own_state, request.target_prediction, request.target_goal,
+                             request.peer_plans, request.time_limit_s, request.warm_start))

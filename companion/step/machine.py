@@ -450,11 +450,13 @@ class StepMachine:
     def _planned(self, cur: _Step, now: float, result: Any, error: str | None, out: list[Action]) -> None:
         """The P3 answer, or the fallback: the previous plan shifted, else hold (ARCHITECTURE "One planning step")."""
         T = self.ps.horizon
-        usable = error is None and result is not None and result.usable
-        why = error if error is not None else f"P3 {result.status} ({result.message[:200]})" if result is not None else ""
+        if error is None and not isinstance(result, pipeline.P3Outcome):
+            error = f"not a P3 answer: {type(result).__name__}"
+        usable = error is None and result.usable
+        why = error if error is not None else f"P3 {result.status} ({result.message[:200]})"
         if usable:
-            positions, velocities, status = np.asarray(result.positions), np.asarray(result.velocities), result.status
-            self.my_controls = np.asarray(result.controls, float)
+            positions, velocities, status = result.positions, result.velocities, result.status
+            self.my_controls = result.controls
             self.solver_failed = False
         else:
             self.my_controls = None
@@ -468,7 +470,7 @@ class StepMachine:
                 status = "hold"
                 self.solver_failed = True
                 self._event(out, now, "error", f"{why}: holding", "error", cur.step)
-        solve_time = float(result.solve_time_s) if result is not None else 0.0
+        solve_time = result.solve_time_s if isinstance(result, pipeline.P3Outcome) else 0.0
         plan = schema.Plan(**self._stamp(now, cur.t), step=cur.step, positions_enu=tuple(map(tuple, positions)),
                            velocities_enu=tuple(map(tuple, velocities)), solve_status=status,
                            solve_time_s=solve_time, predicted=status == "shifted")
