@@ -30,8 +30,9 @@ from companion.sdnotify import Notifier
 from companion.setpoints import Flight
 from companion.signing import load_signing_key
 from companion.solver_worker import SolverWorker, WorkerError
-from companion.step import (Action, Adopt, Dropped, Joined, Left, Publish, Received, Solve, Solved, StepConfig,
-                            StepDone, StepInput, StepMachine, Tick, Wake, WaitUntil)
+from companion.step.events import (Action, Adopt, Dropped, Joined, Left, Publish, Received, Solve, Solved, StepDone,
+                                   StepInput, Tick, Wake, WaitUntil)
+from companion.step.machine import StepConfig, StepMachine
 from companion.step.wire import STEP_MESSAGES, decode_sample
 
 log = logging.getLogger(__name__)

@@ -19,7 +19,7 @@ import numpy as np
 from companion.autopilot import AutopilotLink
 from companion.engage import Ack, EngageMachine, Phase, Telemetry
 from companion.safety import Mode
-from companion.step import StepMachine
+from companion.step.machine import StepMachine
 
 EventFn = Callable[..., None]  # (category, text, severity=...)
 

@@ -8,9 +8,3 @@
 - `wire`: publications as Zenoh key + payload, payloads back as inputs;
 - `team.InMemoryTeam`: N machines over an in-memory transport (the experiment runner, tests).
 """
-from companion.step.events import (Action, Adopt, Dropped, Joined, Left, Publish, Received, Solve, Solved, StepDone,
-                                   StepInput, Tick, Wake, WaitUntil)
-from companion.step.machine import Phase, StepConfig, StepMachine
-
-__all__ = ["Action", "Adopt", "Dropped", "Joined", "Left", "Phase", "Publish", "Received", "Solve", "Solved",
-           "StepConfig", "StepDone", "StepInput", "StepMachine", "Tick", "Wake", "WaitUntil"]

@@ -16,7 +16,7 @@ from typing import Any
 
 from companion import pipeline, schema
 from companion.clock import FakeClock
-from companion.step import wire
+import companion.step.wire as wire
 from companion.step.events import (Action, Adopt, Dropped, Joined, Left, Publish, Received, Solve, Solved, StepDone,
                                    StepInput, Tick, Wake, WaitUntil)
 from companion.step.machine import StepMachine

@@ -35,7 +35,7 @@ from companion.core.estimation.particle_filter import sample_gaussian
 from companion.core.metrics import consecutive_jammed, detections_sphere
 from companion.core.planning.p1 import P1Problem, solve_p1
 from companion.mission import MissionIn
-from companion.step import StepConfig, StepMachine
+from companion.step.machine import StepConfig, StepMachine
 from companion.step.team import InMemoryTeam
 from sim_bridge.experiment.scenario import ScenarioIn
 from sim_bridge.report.recording import Recording

@@ -8,8 +8,8 @@ import pytest
 from companion import pipeline, schema
 from companion.mission import MissionIn
 from companion.safety import Mode
-from companion.step import (Adopt, Dropped, Joined, Left, Phase, Publish, Received, Solve, Solved, StepConfig,
-                            StepDone, StepMachine, Tick, Wake, WaitUntil)
+from companion.step.events import Adopt, Dropped, Joined, Left, Publish, Received, Solve, Solved, StepDone, Tick, Wake, WaitUntil
+from companion.step.machine import Phase, StepConfig, StepMachine
 from companion.step.team import InMemoryTeam
 
 START = {1: [110.0, 70.0, 30.0, 0, 0, 0], 2: [80.0, 70.0, 30.0, 0, 0, 0], 3: [80.0, 100.0, 30.0, 0, 0, 0]}
