@@ -154,10 +154,6 @@ class ScenarioIn(MissionIn):
             errors.append(f"agents: sysids must be unique, got {sysids}")
         if self.target.goal_m is None:
             errors.append("target.goal_m: the simulated target needs a goal to fly P1 to")
-        lo, hi = self.area.min, self.area.max
-        for k, a in enumerate(self.agents):
-            if not all(l <= p <= h for l, p, h in zip(lo, a.position_m, hi)):
-                errors.append(f"agents.{k}.position_m: {a.position_m} is outside the area {lo}..{hi}")
         if errors:
             raise ValueError("; ".join(errors))
         return self

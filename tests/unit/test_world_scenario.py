@@ -97,7 +97,7 @@ def test_scenario_loads_and_bad_values_name_their_key(tmp_path: Path) -> None:
     assert load_mission(SMOKE) == sc.mission_in()
     raw = tomllib.loads(SMOKE.read_text())
     for mutate, key in [(lambda d: d["agents"][1].update(flavour="inav"), "agents.1.flavour"),
-                        (lambda d: d["agents"][1].update(position_m=[900.0, 0.0, 0.0]), "agents.1.position_m"),
+                        (lambda d: d["agents"][1].update(position_m=[900.0, 0.0]), "agents.1.position_m"),
                         (lambda d: d["radar"].update(range_m=-1), "radar.range_m"),
                         (lambda d: d["target"].update(goal_m=[1, 2]), "target.goal_m"),
                         (lambda d: d.update(colour="red"), "colour"),
