@@ -68,3 +68,14 @@ def test_bad_mission_names_the_key(tmp_path, text, key):
 def test_missing_file_is_a_clear_error(tmp_path):
     with pytest.raises(ConfigError, match="cannot read"):
         load_mission(tmp_path / "nope.toml")
+
+
+def test_the_backend_enumeration_is_the_solver_registry():
+    from typing import get_args
+
+    from companion.core.planning.backends import DEFAULT_BACKEND, available_backends
+    from companion import defaults
+    from companion.mission import Backend
+
+    assert sorted(get_args(Backend)) == available_backends()
+    assert DEFAULT_BACKEND == defaults.BACKEND == "bnb"
