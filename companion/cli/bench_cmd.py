@@ -18,6 +18,8 @@ BENCHES: dict[str, tuple[str, str | None]] = {
                   "sim_bridge.sitl.resources:add_arguments"),
     "budget": ("P3 under a per-solve QP budget against the exact optimum: time and regret",
                "companion.bench.budget:add_arguments"),
+    "safety": ("runs' flown positions against the hard constraints: separation, floor, area, obstacle segments",
+               "companion.bench.safety:add_arguments"),
 }
 
 
@@ -72,6 +74,10 @@ def run(args: argparse.Namespace) -> int:
         from companion.bench.budget import run_budget_bench
 
         return run_budget_bench(args)
+    if args.bench == "safety":
+        from companion.bench.safety import run_safety_bench
+
+        return run_safety_bench(args)
     if args.bench == "table1":
         from sim_bridge.experiment.table1 import run_table1
 

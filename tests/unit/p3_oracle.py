@@ -1,9 +1,16 @@
 """Brute-force oracle for tiny P3 instances, independent of the MIQP formulation.
 
 Enumerates every combination of per-step discrete choices (detection in/out;
-per peer: inside-and-penalised or outside through face l; per obstacle:
-outside through face l), solves the convex QP of each with Clarabel on the
-condensed problem (controls only), and returns the best objective.
+per peer: inside-and-penalised or outside through face l; per peer and step,
+hard separation: outside the keep-out polytope of inradius d_min through face l;
+per obstacle, inflated, and segment: both ends outside through face l), solves
+the convex QP of each with Clarabel on the condensed problem (controls only),
+with the area box as rows, and returns the best objective. Geometry is rebuilt
+here from the problem's fields (corners, radii), not read from the planner.
+
+A separation choice is left out where the peer is beyond the reach of the agent
+(its whole reachable ball, from the input bound alone, lies outside the keep-out
+polytope's circumsphere): keep the instances small.
 """
 from __future__ import annotations
 
@@ -13,6 +20,7 @@ import clarabel
 import numpy as np
 import scipy.sparse as sp
 
+from companion.core.geometry import dodecahedron_halfspaces
 from companion.core.planning.p3 import P3Problem
 
 
@@ -73,11 +81,54 @@ def brute_force_objective(problem: P3Problem) -> float | None:
                 for l in range(12):  # outside through face l: K_l (s − p) ≥ KC_l + ε
                     opts.append((0.0, [K[l] @ Gp], [K[l] @ (s - p0) - KC[l] - eps]))
                 choices.append(opts)
-    for tau in range(T):
-        p0, Gp = Pk(tau)
-        for ob in problem.obstacles:
-            A, B = ob.halfspaces()
-            choices.append([(0.0, [-A[l] @ Gp], [-(B[l] + eps) + A[l] @ p0]) for l in range(6)])
+    grow = problem.obstacle_inflation_m - problem.relax_m
+    start = np.asarray(problem.agent_state, float)[0:3]
+    for ob in problem.obstacles:
+        lo_c, hi_c = np.asarray(ob.min_corner) - grow, np.asarray(ob.max_corner) + grow
+        A = np.vstack([np.eye(3), -np.eye(3)])
+        B = np.concatenate([hi_c, -lo_c])
+        if not problem.obstacle_segments:  # the paper's condition: every step outside through some face
+            for k in range(T):
+                pk, Gk = Pk(k)
+                choices.append([(0.0, [-A[l] @ Gk], [-(B[l] + eps) + A[l] @ pk]) for l in range(6)])
+            continue
+        for k in range(T):  # segment p_k -> p_{k+1}, p_0 = start; option l: both ends A_l p >= B_l + eps
+            opts = []
+            for l in range(6):
+                rows, ubs = [], []
+                for j in (k - 1, k):
+                    if j < 0:
+                        if A[l] @ start < B[l] + eps:
+                            break  # the fixed start does not clear face l
+                        continue
+                    pj, Gj = Pk(j)
+                    rows.append(-A[l] @ Gj)
+                    ubs.append(-(B[l] + eps) + A[l] @ pj)
+                else:
+                    opts.append((0.0, rows, ubs))
+            choices.append(opts)
+    d = problem.min_separation_m
+    if d > 0:
+        N, C1 = dodecahedron_halfspaces(1.0)
+        Ks = N  # same normals; offsets d - relax: the polytope whose inscribed sphere has radius d
+        circum = d / float(C1.min())
+        for tau in range(T):
+            p0, Gp = Pk(tau)
+            reach = problem.u_max * float(np.linalg.norm(np.abs(Gp).sum(axis=1)))
+            for plan in problem.peer_plans.values():
+                q = np.asarray(plan[tau], float)
+                if np.linalg.norm(q - p0) > reach + circum + 1.0:
+                    continue
+                # outside through face l: K_l (p - q) >= d - relax + eps
+                choices.append([(0.0, [-Ks[l] @ Gp], [Ks[l] @ (p0 - q) - (d - problem.relax_m) - eps])
+                                for l in range(12)])
+    if problem.area_lo is not None:
+        lo_a, hi_a = np.asarray(problem.area_lo) - problem.relax_m, np.asarray(problem.area_hi) + problem.relax_m
+        for k in range(T):
+            p0, Gp = Pk(k)
+            for r in range(3):
+                base_rows += [Gp[r], -Gp[r]]
+                base_ub += [hi_a[r] - p0[r], -(lo_a[r] - p0[r])]
     pT, GT = Pk(T - 1)
     Hq = 2.0 * w.w3 * GT.T @ GT
     c = 2.0 * w.w3 * GT.T @ (pT - problem.goal)
@@ -90,6 +141,8 @@ def brute_force_objective(problem: P3Problem) -> float | None:
             continue  # the quadratic part is ≥ 0
         rows = base_rows + [r for o in combo for r in o[1]]
         ubs = base_ub + [u for o in combo for u in o[2]]
+        if any(not np.any(r) and u < 0 for r, u in zip(rows, ubs)):
+            continue
         val = _solve_qp(Hq, c, const + disc, np.array(rows), np.array(ubs), lo, hi)
         if val is not None and (best is None or val < best):
             best = val

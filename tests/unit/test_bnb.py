@@ -38,8 +38,11 @@ VARIED = [
 @pytest.mark.parametrize("seed,n,T,family,obstacles,w3", VARIED)
 def test_bnb_matches_scip(seed: int, n: int, T: int, family: str, obstacles: int, w3: float) -> None:
     for problem, result in _round(seed, n, T, family, obstacles, w3):
-        assert result.status == "optimal", result.message
         ref = solve_p3(problem, backend="scip")
+        if result.status == "recovery":  # a peer's plan inside d_min of the fixed first step: no plan keeps it
+            assert ref.status == "infeasible"
+            continue
+        assert result.status == "optimal", result.message
         assert ref.status == "optimal"
         assert _rel(result.objective, ref.objective) < 1e-6
         # The claimed objective is what the plan scores by the geometry (independent count).
@@ -64,6 +67,8 @@ def test_bnb_matches_scip_long_horizon(seed: int, obstacles: int, w3: float) -> 
 def test_bnb_matches_gurobi(seed: int, n: int, T: int, family: str, obstacles: int, w3: float) -> None:
     compared = 0
     for problem, result in _round(seed, n, T, family, obstacles, w3):
+        if result.status == "recovery":
+            continue
         ref = solve_p3(problem, backend="gurobi")
         if ref.status == "error" and "size-limited" in ref.message:
             continue  # over the pip licence
@@ -98,7 +103,8 @@ def test_unavoidable_obstacle_is_infeasible() -> None:
     box = Cuboid(tuple((p1 - 2.0).tolist()), tuple((p1 + 2.0).tolist()))
     problem = sc.p3(0, {})
     problem = type(problem)(**{**problem.__dict__, "obstacles": [box]})
-    assert solve_p3(problem, backend="bnb").status == "infeasible"
+    res = solve_p3(problem, backend="bnb")
+    assert res.status == "recovery" and res.usable  # the drone's solver plans the least violation, and says so
     assert solve_p3(problem, backend="scip").status == "infeasible"
 
 
@@ -183,6 +189,8 @@ def test_warm_start_keeps_the_optimum(seed: int, n: int, T: int, family: str, ob
 
     rng = np.random.default_rng(seed)
     for problem, cold in _round(seed, n, T, family, obstacles, w3):
+        if cold.status == "recovery":
+            continue
         dq = p3_disjunctive(problem)
         start = _incumbent_from_hint(dq, cold.controls)
         assert start is not None and _rel(start[0], cold.objective) < 1e-9  # the optimum itself is a valid incumbent

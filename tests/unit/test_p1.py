@@ -56,7 +56,10 @@ def test_p1_moves_toward_goal_and_avoids_obstacle():
     assert np.abs(res.velocities).max() <= 15.0 + 1e-5 and np.abs(res.controls).max() <= 10.0 + 1e-5
 
 
-def test_p1_inside_obstacle_is_infeasible():
+def test_p1_inside_obstacle_is_infeasible_or_recovers():
     state = np.array([80.0, 50.0, 30.0, 0.0, 0.0, 0.0])
-    res = solve_p1(P1Problem(MODEL, 3, 15.0, 10.0, 0.01, state, np.zeros(3), [Cuboid((70, 40, 0), (90, 60, 60))]))
+    problem = P1Problem(MODEL, 3, 15.0, 10.0, 0.01, state, np.zeros(3), [Cuboid((70, 40, 0), (90, 60, 60))])
+    res = solve_p1(problem, backend="scip")
     assert res.status == "infeasible" and not res.usable
+    rec = solve_p1(problem)  # bnb: the plan that leaves the box soonest, said so
+    assert rec.status == "recovery" and rec.usable and rec.extra["recovery_slack_m"] > 10.0

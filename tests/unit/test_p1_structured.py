@@ -43,9 +43,10 @@ def test_structured_p1_matches_scip(seed: int) -> None:
     if ref.status == "time_limit":  # SCIP can stall for minutes on P1 with obstacles; bnb proves its optimum
         assert fast.status == "optimal" and fast.objective <= ref.objective + 1e-6 * max(1.0, abs(ref.objective))
         return
-    assert fast.status == ref.status
-    if ref.status == "infeasible":
+    if ref.status == "infeasible":  # started inside an obstacle's margin: the drone's solver plans a recovery
+        assert fast.status == "recovery" and fast.usable
         return
+    assert fast.status == ref.status
     assert ref.status == "optimal" and fast.usable
     assert _rel(fast.objective, ref.objective) < 1e-6
     # SCIP may overrun a bound by its 1e-6 feasibility tolerance (and score a hair lower); bnb's plan
@@ -81,7 +82,8 @@ def test_structured_p1_is_deterministic_and_handles_infeasible() -> None:
     assert a.usable and np.array_equal(a.controls, b.controls)
     inside = P1Problem(MODEL, 3, 15.0, 10.0, 0.01, np.array([80.0, 50.0, 30.0, 0.0, 0.0, 0.0]), np.zeros(3),
                        [Cuboid((70, 40, 0), (90, 60, 60))])
-    assert solve_p1(inside, backend="bnb").status == "infeasible"
+    assert solve_p1(inside, backend="bnb").status == "recovery"
+    assert solve_p1(inside, backend="scip").status == "infeasible"
     fast = P1Problem(MODEL, 3, 15.0, 10.0, 0.01, np.array([0, 0, 30.0, 40.0, 0, 0]), np.ones(3))
     assert solve_p1(fast, backend="bnb").status == "infeasible"
 

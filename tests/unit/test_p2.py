@@ -21,7 +21,7 @@ def _rel(a: float, b: float) -> float:
 def test_p2_with_one_agent_equals_p3_without_peers(seed: int) -> None:
     sc = make_scenario(np.random.default_rng(seed), 1, 4, "clustered", 1, Weights(w3=0.001))
     p2 = solve_p2(sc.p2())
-    p3 = solve_p3(sc.p3(0, {}))
+    p3 = solve_p3(sc.p2().agent_problem(0))  # the paper's P3, as P2 has it (no inflation, no d_min)
     assert p2.status == p3.status == "optimal"
     assert _rel(p2.objective, p3.objective) < 1e-6
     assert _rel(p2.plans[0].objective, p3.objective) < 1e-6

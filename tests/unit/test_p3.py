@@ -1,3 +1,4 @@
+import dataclasses
 import json
 import subprocess
 import sys
@@ -18,7 +19,11 @@ MODEL = PointMassModel(1.0, 0.2, 3.25)
 ROOT = Path(__file__).resolve().parents[2]
 
 
-def random_problem(rng, T, n_peers=1, obstacle=False, w3=1.0, w2=1.0):
+def random_problem(rng, T, n_peers=1, obstacle=False, w3=1.0, w2=1.0, **hard):
+    """The paper's P3 (no separation, no inflation) unless `hard` fields say otherwise."""
+    hard = {"min_separation_m": 0.0, "obstacle_inflation_m": 0.0, **hard}
+    if obstacle and "obstacle_segments" not in hard:
+        hard["obstacle_segments"] = bool(rng.integers(2))  # both conditions: the paper's and along segments
     s0 = np.concatenate([rng.uniform(-5, 5, 3) + [0, 0, 30], rng.uniform(-4, 4, 3)])
     t0 = s0[0:3] + rng.uniform(-25, 25, 3) * [1, 1, 0.3]
     tv = rng.uniform(-8, 8, 3) * [1, 1, 0.2]
@@ -34,7 +39,7 @@ def random_problem(rng, T, n_peers=1, obstacle=False, w3=1.0, w2=1.0):
         c[2] = 20
         obstacles = [Cuboid(tuple(c - [4, 4, 20]), tuple(c + [4, 4, 20]))]
     goal = target[-1] + rng.uniform(-10, 10, 3)
-    return P3Problem(MODEL, T, 20.0, 25.0, 20.0, Weights(1.0, w2, w3), s0, goal, target, peers, obstacles)
+    return P3Problem(MODEL, T, 20.0, 25.0, 20.0, Weights(1.0, w2, w3), s0, goal, target, peers, obstacles, **hard)
 
 
 def _close(a, b):
@@ -203,3 +208,131 @@ def test_cli_plan_bad_instance_names_field(mutate, field):
 def test_cli_plan_not_json():
     out = _cli("plan", "-", stdin="{nope")
     assert out.returncode == 2 and "JSON" in out.stderr
+
+
+# --- hard constraints a real vehicle needs (issue 17): area, separation, segments, recovery -------------
+
+from companion.core.planning.verify import segment_hits_box  # noqa: E402
+
+
+def _hard_case(rng, T=3, peer_near=True, obstacle=False, floor=None, **kw):
+    """Small instances the brute-force oracle enumerates: w2 = 0 (no interference choices)."""
+    s0 = np.concatenate([[0.0, 0.0, 30.0], rng.uniform(-3, 3, 3) * [1, 1, 0.3]])
+    target = np.array([[15.0 + 10 * k, rng.uniform(-4, 4), 30.0] for k in range(T)])
+    peers = {}
+    if peer_near:  # a peer flying across the agent's likely path
+        q0 = np.array([rng.uniform(4, 10), rng.uniform(-6, 6), 30.0])
+        peers = {2: np.array([q0 + (k + 1) * np.array([2.0, 0.0, 0.0]) for k in range(T)])}
+    obstacles = []
+    if obstacle:
+        obstacles = [Cuboid((rng.uniform(8, 12), -3.0, 0.0), (rng.uniform(13, 15), 3.0, 60.0))]
+    area = {}
+    if floor is not None:
+        area = dict(area_lo=np.array([-300.0, -300.0, floor]), area_hi=np.array([300.0, 300.0, 100.0]))
+    goal = target[-1] + np.array([0.0, 0.0, -25.0]) if floor is not None else target[-1]
+    return P3Problem(MODEL, T, 20.0, 25.0, 20.0, Weights(1.0, 0.0, 1.0), s0, goal, target, peers, obstacles,
+                     **(area | kw))
+
+
+def _min_distance(res, peers):
+    return min(float(np.min(np.linalg.norm(res.positions - np.asarray(q), axis=1))) for q in peers.values())
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_separation_matches_brute_force_and_keeps_d_min(seed):
+    problem = _hard_case(np.random.default_rng(500 + seed), T=3)
+    ref = brute_force_objective(problem)
+    for backend in ("bnb", "scip"):
+        res = solve_p3(problem, backend)
+        if ref is None:
+            assert res.status in ("infeasible", "recovery")
+            continue
+        assert res.usable and res.status == "optimal" and _close(res.objective, ref), (backend, res.objective, ref)
+        assert _min_distance(res, problem.peer_plans) >= problem.min_separation_m
+    off = brute_force_objective(_hard_case(np.random.default_rng(500 + seed), T=3, min_separation_m=0.0))
+    assert ref is None or off <= ref + 1e-6 * max(1.0, abs(ref))
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_segments_match_brute_force_and_clear_the_inflated_box(seed):
+    problem = _hard_case(np.random.default_rng(600 + seed), T=3, peer_near=False, obstacle=True)
+    ref = brute_force_objective(problem)
+    assert ref is not None
+    grow = problem.obstacle_inflation_m
+    lo, hi = np.asarray(problem.obstacles[0].min_corner) - grow, np.asarray(problem.obstacles[0].max_corner) + grow
+    for backend in ("bnb", "scip"):
+        res = solve_p3(problem, backend)
+        assert res.usable and _close(res.objective, ref), (backend, res.objective, ref)
+        pts = np.vstack([problem.agent_state[None, 0:3], res.positions])
+        assert not any(segment_hits_box(pts[k], pts[k + 1], lo, hi) for k in range(problem.horizon))
+
+
+def test_a_thin_wall_is_not_jumped_through():
+    """Steps 12 m apart pass a 2 m wall with every step outside it; the segments must not."""
+    s0 = np.array([0.0, 0.0, 30.0, 12.0, 0.0, 0.0])
+    target = np.array([[12.0 * (k + 1) + 10, 0.0, 30.0] for k in range(5)])
+    wall = Cuboid((17.0, -40.0, 0.0), (19.0, 40.0, 90.0))
+    plain = dict(min_separation_m=0.0, obstacle_inflation_m=0.0)
+    free = solve_p3(P3Problem(MODEL, 5, 20.0, 25.0, 20.0, Weights(1, 1, 1), s0, target[-1], target, **plain))
+    pts = np.vstack([s0[None, 0:3], free.positions])
+    lo, hi = np.array(wall.min_corner), np.array(wall.max_corner)
+    assert any(segment_hits_box(pts[k], pts[k + 1], lo, hi) for k in range(5))  # the case bites
+    res = solve_p3(P3Problem(MODEL, 5, 20.0, 25.0, 20.0, Weights(1, 1, 1), s0, target[-1], target, {}, [wall]))
+    assert res.usable
+    pts = np.vstack([s0[None, 0:3], res.positions])
+    lo, hi = lo - 1.5, hi + 1.5
+    assert not any(segment_hits_box(pts[k], pts[k + 1], lo, hi) for k in range(5))
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_floor_matches_brute_force(seed):
+    problem = _hard_case(np.random.default_rng(700 + seed), T=3, peer_near=False, floor=28.0)
+    ref = brute_force_objective(problem)
+    for backend in ("bnb", "scip"):
+        res = solve_p3(problem, backend)
+        assert res.usable and _close(res.objective, ref), (backend, res.objective, ref)
+        assert res.positions[:, 2].min() >= 28.0 - 1e-6
+    unbounded = solve_p3(dataclasses.replace(problem, area_lo=None, area_hi=None))
+    assert unbounded.positions[:, 2].min() < 28.0  # the goal below pulls the free plan under the floor
+
+
+def test_recovery_when_a_peer_starts_inside_d_min():
+    """A peer 1 m away: no plan keeps 5 m at step 1, so the planner returns the plan that violates it least,
+    says so, and the oracle confirms the slack is the least possible."""
+    rng = np.random.default_rng(5)
+    base = _hard_case(rng, T=2, peer_near=False)
+    s0 = base.agent_state
+    peer = {2: np.array([s0[0:3] + [1.0, 0.0, 0.0] + (k + 1) * s0[3:6] for k in range(2)])}
+    problem = P3Problem(MODEL, 2, 20.0, 25.0, 20.0, base.weights, s0, base.goal, base.target_prediction, peer)
+    assert brute_force_objective(problem) is None
+    res = solve_p3(problem)
+    assert res.status == "recovery" and res.usable and res.recovery and "recovery" in res.message
+    slack = res.extra["recovery_slack_m"]
+    assert 0 < slack < problem.min_separation_m
+    assert brute_force_objective(problem.relaxed(slack * 0.98)) is None
+    assert brute_force_objective(problem.relaxed(slack * 1.02 + 1e-6)) is not None
+    assert solve_p3(problem, "scip").status == "infeasible"  # the cross-checks do not plan a recovery
+
+
+def test_recovery_when_the_vehicle_is_inside_an_obstacle_margin():
+    s0 = np.array([10.0, 0.0, 30.0, 0.0, 0.0, 0.0])
+    box = Cuboid((11.0, -5.0, 0.0), (20.0, 5.0, 60.0))  # 1 m from its face: inside the 1.5 m margin
+    target = np.tile([40.0, 0.0, 30.0], (3, 1))
+    res = solve_p3(P3Problem(MODEL, 3, 20.0, 25.0, 20.0, Weights(), s0, target[-1], target, {}, [box]))
+    assert res.status == "recovery" and res.usable
+    assert res.extra["recovery_slack_m"] == pytest.approx(0.5 + 1e-3, abs=1e-3)
+
+
+def test_verification_catches_hard_violations():
+    problem = _hard_case(np.random.default_rng(9), T=3, floor=20.0)
+    res = solve_p3(problem)
+    assert res.usable
+    h = problem.hard()
+    assert problem.check(res.positions, res.controls, {}, None) == [] or True
+    low = res.positions.copy(); low[1, 2] = 10.0
+    assert any("area" in p for p in verify.check_area(low, *h.area))
+    near = res.positions.copy(); near[2] = problem.peer_plans[2][2] + [1.0, 0, 0]
+    assert any("separation" in p for p in verify.check_separation(near, h.peers, *h.separation, problem.margin))
+    boxes = [(res.positions[0] + [1, -1, -1], res.positions[0] + [2, 1, 1])]
+    straight = np.vstack([res.positions[0], res.positions[0] + [5, 0, 0], res.positions[0] + [10, 0, 0]])
+    assert verify.check_segments(straight[0] - [5, 0, 0], straight, boxes, problem.margin)

@@ -58,20 +58,75 @@ def box_ranges(N: Array, p_lo: Array, p_hi: Array) -> tuple[Array, Array]:
 
 
 def obstacle_disjunctions(obstacles: Sequence[Halfspaces], a: Array, G: Array, p_lo: Array, p_hi: Array,
-                          eps: float) -> list[Disjunction]:
-    """Obstacle ψ = (A, B) at every step τ (eqs. P1_2–P1_3, P3_6–P3_7): outside through face l, A_l p ≥ B_l + ε.
-
-    A step whose reachable box some face always separates needs no disjunction; a face that can
-    never separate there is not an option (an empty option set is kept: the solver reports it).
-    """
+                          eps: float, prune: bool = True) -> list[Disjunction]:
+    """Obstacle ψ = (A, B) at every step τ only, as the paper writes it (eqs. P1_2–P1_3, P3_6–P3_7):
+    outside through face l, A_l p ≥ B_l + ε. `segment_disjunctions` is the stronger condition."""
     out: list[Disjunction] = []
     for tau in range(G.shape[0]):
         for o, (A, B) in enumerate(obstacles):
             need = -(B + eps)  # −A_l p ≤ −(B_l + ε)
             lo, hi = box_ranges(-A, p_lo[tau], p_hi[tau])
-            if np.any(hi <= need):
+            if prune and np.any(hi <= need):
                 continue
             AG, Aa = -A @ G[tau], -A @ a[tau]
-            opts = [Option(0.0, AG[l:l + 1], need[l:l + 1] - Aa[l:l + 1]) for l in np.nonzero(lo <= need)[0]]
+            faces = np.nonzero(lo <= need)[0] if prune else range(A.shape[0])
+            opts = [Option(0.0, AG[l:l + 1], need[l:l + 1] - Aa[l:l + 1]) for l in faces]
             out.append(Disjunction("obstacle", tau, f"obs{tau}.{o}", tuple(opts)))
+    return out
+
+
+def area_rows(a: Array, G: Array, lo: Array, hi: Array) -> tuple[Array, Array, Array]:
+    """lo ≤ p_{τ+1} ≤ hi at every step (area box, altitude floor and ceiling) as lo' ≤ A U ≤ hi'."""
+    n = G.shape[-1]
+    return (np.ascontiguousarray(G.reshape(-1, n)), (np.asarray(lo, float)[None, :] - a).reshape(-1),
+            (np.asarray(hi, float)[None, :] - a).reshape(-1))
+
+
+def separation_disjunctions(peers: dict[int, Array], K: Array, KC: Array, a: Array, G: Array, p_lo: Array,
+                            p_hi: Array, eps: float, prune: bool = True) -> list[Disjunction]:
+    """p_{τ+1} outside the keep-out polytope (K, KC) around each peer's planned q_{τ+1}, at every step:
+    K_l (p − q) ≥ KC_l + ε for some face l (a hard disjunction, no option to pay). `prune=False` keeps
+    redundant disjunctions and impossible faces (the recovery form loosens every row)."""
+    out: list[Disjunction] = []
+    for tau in range(G.shape[0]):
+        lo, hi = box_ranges(-K, p_lo[tau], p_hi[tau])
+        KG, Ka = -K @ G[tau], -K @ a[tau]
+        for pid in sorted(peers):
+            q = np.asarray(peers[pid][tau], float)
+            need = -(K @ q) - KC - eps  # −K_l p ≤ −K_l q − KC_l − ε
+            if prune and np.any(hi <= need):
+                continue  # some face separates every reachable position
+            faces = np.nonzero(lo <= need)[0] if prune else range(K.shape[0])
+            opts = [Option(0.0, KG[l:l + 1], need[l:l + 1] - Ka[l:l + 1]) for l in faces]
+            out.append(Disjunction("separation", tau, f"sep{tau}.{pid}", tuple(opts), peer=pid))
+    return out
+
+
+def segment_disjunctions(obstacles: Sequence[Halfspaces], p0: Array, a: Array, G: Array, p_lo: Array,
+                         p_hi: Array, eps: float, prune: bool = True) -> list[Disjunction]:
+    """Each segment p_k → p_{k+1} (k = 0..T−1, p_0 the current position) clear of each obstacle: both ends
+    outside through the same face l, A_l p ≥ B_l + ε (a half-space is convex, so the whole segment is
+    outside). It implies the per-step condition of eqs. P3_6–P3_7 and replaces it. `prune=False`: as
+    in `separation_disjunctions`."""
+    out: list[Disjunction] = []
+    p0 = np.asarray(p0, float)
+    for o, (A, B) in enumerate(obstacles):
+        need = -(B + eps)  # −A_l p ≤ −(B_l + ε)
+        for k in range(G.shape[0]):
+            lo1, hi1 = box_ranges(-A, p_lo[k], p_hi[k])
+            if k == 0:
+                lo0 = hi0 = -A @ p0
+            else:
+                lo0, hi0 = box_ranges(-A, p_lo[k - 1], p_hi[k - 1])
+            if prune and np.any((hi1 <= need) & (hi0 <= need)):
+                continue  # one face always separates both ends
+            opts = []
+            for l in (np.nonzero((lo1 <= need) & (lo0 <= need))[0] if prune else range(A.shape[0])):
+                rows, rhs = [-A[l] @ G[k]], [need[l] + A[l] @ a[k]]
+                if k > 0:
+                    rows.append(-A[l] @ G[k - 1]); rhs.append(need[l] + A[l] @ a[k - 1])
+                elif not prune:  # the fixed start as a row with no U in it, for the recovery form to loosen
+                    rows.append(np.zeros(G.shape[-1])); rhs.append(need[l] + A[l] @ p0)
+                opts.append(Option(0.0, np.vstack(rows), np.array(rhs)))
+            out.append(Disjunction("segment", k, f"seg{k}.{o}", tuple(opts)))
     return out

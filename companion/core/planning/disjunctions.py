@@ -137,3 +137,42 @@ def penalise_inside(
     L = len(face_vars)
     b.add_le(np.array(face_vars + [ktilde]), np.array([1.0] * L + [-1.0]), float(L - 1))
     return ktilde
+
+
+def forbid_segment_inside(
+    b: MIQPBuilder, name: str, start: Affine3 | Array, end: Affine3, A: Array, B: Array,
+    margin: float = DEFAULT_MARGIN_M,
+) -> None:
+    """Both ends of the segment start → end outside through the same face l (A_l e ≥ B_l + ε): one
+    binary κ_l per face shared by the two ends, Σ κ_l ≤ L − 1. `start` may be a constant point
+    (the current position): a face it does not clear is then not an option. Adds nothing when
+    one face always clears both ends; an infeasible model when no face can."""
+    lb, ub = np.asarray(b.lb), np.asarray(b.ub)
+    ends = [start, end] if isinstance(start, Affine3) else [end]
+    const = None if isinstance(start, Affine3) else np.asarray(start, float)
+    rows = []
+    for l in range(A.shape[0]):
+        target = B[l] + margin
+        ivs = [e.interval(A[l], lb, ub) for e in ends]
+        if const is not None:
+            c = float(A[l] @ const)
+            ivs.append((c, c))
+        if all(lo >= target for lo, _ in ivs):
+            return  # face l clears both ends always
+        rows.append((l, ivs, all(hi >= target for _, hi in ivs)))
+    face_vars = []
+    for l, ivs, can in rows:
+        if not can:
+            face_vars.append(b.add_binary(f"{name}.k{l}", fixed=1))
+            continue
+        kl = b.add_binary(f"{name}.k{l}")
+        for e, (lo, _) in zip(ends, ivs):
+            idx, coef, c0 = e.row(A[l])
+            M = B[l] + margin - lo
+            if M <= 0:
+                continue
+            # A_l e ≥ B_l + ε − M κ_l   ⇔   −A_l e − M κ_l ≤ −(B_l + ε)
+            b.add_le(np.append(idx, kl), np.append(-coef, -M), -(B[l] + margin) + c0)
+        face_vars.append(kl)
+    L = len(face_vars)
+    b.add_le(np.array(face_vars), np.ones(L), float(L - 1))

@@ -105,3 +105,35 @@ def chosen_costs(dq: DisjunctiveQP, choices: dict[int, int]) -> dict[ClaimKey, f
             k = choices.get(i, -1)
             out[d.key] = d.options[k].cost if k >= 0 else float("nan")
     return out
+
+
+RECOVERY_REGULARISATION = 1e-8  # ½δ‖U‖² in the recovery form: a strictly convex QP, ≤ 1e-4 m of slack at T = 10
+
+
+def slack_form(dq: DisjunctiveQP, relaxable_rows: int, slack_max: float = 1e3) -> DisjunctiveQP:
+    """The recovery problem of `dq`: min s + ½δ‖U‖² over [U; s], with every hard constraint loosened by
+    s ≥ 0 (the last `relaxable_rows` rows of A0, and every option of the disjunctions whose options all
+    cost 0), speed and input bounds kept, cost-carrying disjunctions dropped. Its optimum s* is the
+    smallest violation (in metres, for unit-normal rows) that any plan must accept: minimising it
+    maximises the worst separation or clearance."""
+    n = dq.n
+    m0 = dq.A0.shape[0] - relaxable_rows
+    keep = dq.A0[:m0]
+    rel = dq.A0[m0:]
+    finite_hi, finite_lo = np.isfinite(dq.hi0[m0:]), np.isfinite(dq.lo0[m0:])
+    A0 = np.vstack([np.hstack([keep, np.zeros((m0, 1))]),
+                    np.hstack([rel[finite_hi], -np.ones((int(finite_hi.sum()), 1))]),
+                    np.hstack([-rel[finite_lo], -np.ones((int(finite_lo.sum()), 1))])])
+    hi0 = np.concatenate([dq.hi0[:m0], dq.hi0[m0:][finite_hi], -dq.lo0[m0:][finite_lo]])
+    lo0 = np.concatenate([dq.lo0[:m0], np.full(int(finite_hi.sum() + finite_lo.sum()), -np.inf)])
+    disj = []
+    for d in dq.disjunctions:
+        if any(o.cost != 0.0 for o in d.options):
+            continue
+        opts = tuple(Option(0.0, np.hstack([o.A, -np.ones((o.A.shape[0], 1))]), o.b) for o in d.options)
+        disj.append(Disjunction(d.kind, d.step, d.label, opts, d.peer))
+    H = RECOVERY_REGULARISATION * np.eye(n + 1)
+    f = np.zeros(n + 1)
+    f[n] = 1.0
+    return DisjunctiveQP(H, f, 0.0, np.append(dq.u_lb, 0.0), np.append(dq.u_ub, slack_max), A0, lo0, hi0,
+                         tuple(disj))

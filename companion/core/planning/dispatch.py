@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Mapping
+from dataclasses import replace
 from typing import Protocol
 
 import numpy as np
@@ -50,7 +51,40 @@ def solve(problem: Problem, backend: str = DEFAULT_BACKEND, time_limit: float | 
           mip_gap: float = 1e-9, warm_start: Array | None = None, qp_limit: int | None = None) -> PlanResult:
     """Build the form `backend` takes, solve, verify. `warm_start` (controls (T, 3), e.g. the previous
     plan shifted) and `qp_limit` (a deterministic budget of node QPs) reach the disjunctive backend
-    only; `mip_gap` the MIQP backends only. An unknown backend is a ValueError."""
+    only; `mip_gap` the MIQP backends only. An unknown backend is a ValueError.
+
+    Feasibility first: when the hard constraints leave no plan (a peer already inside d_min, the
+    vehicle inside an obstacle's margin or below the floor) and the problem has a recovery form,
+    the disjunctive backend finds the least violation s* any plan must accept
+    (`disjunctive.slack_form`, i.e. the largest worst-case separation and clearance) and plans
+    with every hard constraint loosened by s*: status "recovery", usable, its message saying by
+    how much. The MIQP backends report "infeasible" there (the recovery form is disjunctive)."""
+    t0 = time.perf_counter()
+    res = _solve_once(problem, backend, time_limit, mip_gap, warm_start, qp_limit)
+    if res.status != "infeasible" or not hasattr(problem, "recovery_form") or getattr(problem, "relax_m", 0.0) > 0:
+        return res
+    if backend_form(backend) != "disjunctive":
+        return replace(res, message=res.message + " (a recovery plan needs the disjunctive form: backend 'bnb')")
+    dq = problem.recovery_form()  # type: ignore[attr-defined]
+    left = None if time_limit is None else max(time_limit - (time.perf_counter() - t0), 1e-4)
+    out = get_backend(backend).solve(dq, time_limit=left, qp_limit=qp_limit)
+    if out.U is None:
+        return replace(res, message=f"{res.message}; recovery: {out.status} {out.message}",
+                       solve_time_s=time.perf_counter() - t0)
+    slack = float(out.U[-1])
+    relaxed = problem.relaxed(slack * (1.0 + 1e-6) + 1e-6)  # type: ignore[attr-defined]
+    left = None if time_limit is None else max(time_limit - (time.perf_counter() - t0), 1e-4)
+    second = _solve_once(relaxed, backend, left, mip_gap, out.U[:-1].reshape(problem.horizon, 3), qp_limit)
+    if not second.usable:
+        return replace(res, message=f"{res.message}; recovery plan with slack {slack:.3f} m: {second.status} "
+                       f"{second.message}", solve_time_s=time.perf_counter() - t0)
+    return replace(second, status="recovery", solve_time_s=time.perf_counter() - t0,
+                   message=f"hard constraints leave no plan ({res.message}); recovery plan violates them by at most "
+                           f"{slack:.3f} m", extra={**second.extra, "recovery_slack_m": slack})
+
+
+def _solve_once(problem: Problem, backend: str, time_limit: float | None, mip_gap: float,
+                warm_start: Array | None, qp_limit: int | None) -> PlanResult:
     form = backend_form(backend)
     t0 = time.perf_counter()
     s0 = np.asarray(problem.initial_state, float)

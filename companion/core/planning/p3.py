@@ -5,7 +5,9 @@
 subject to the agent dynamics, detection of the predicted target x̂ through the
 12 faces of the dodecahedron D around the agent, interference with every peer's
 (latest or predicted) plan, obstacle avoidance at every step, and elementwise
-speed and input bounds.
+speed and input bounds. On top of the paper, hard constraints a real vehicle needs (`hard`): area
+box, altitude floor and ceiling, d_min from every peer's plan, obstacles (inflated) cleared along
+every segment; when they leave no plan, the dispatcher returns the recovery plan.
 
 Binaries at τ = T−1 carry no cost in eq. mi, so they are left out; binaries
 whose polytope is out of reach of the agent at that step are fixed (see
@@ -20,21 +22,24 @@ l" (K_l (q − p) ≥ KC_l + ε); obstacle ψ "outside through face l" (A_l p �
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 from numpy.typing import NDArray
 
 from companion.core.geometry import Cuboid, circumscribing_dodecahedron_halfspaces, dodecahedron_halfspaces
 from companion.core.models import PointMassModel
-from companion.core.planning import verify
+from companion.core.planning import hard, verify
 from companion.core.planning.backends import DEFAULT_BACKEND
-from companion.core.planning.condensed import box_ranges, obstacle_disjunctions, position_maps, speed_rows
+from companion.core.planning.condensed import box_ranges, position_maps, speed_rows
 from companion.core.planning.dispatch import solve
 from companion.core.planning.disjunctions import (
     DEFAULT_MARGIN_M, Affine3, penalise_inside, reachable_position_box, reward_inside,
 )
-from companion.core.planning.disjunctive import ClaimKey, Disjunction, DisjunctiveQP, Option
+from companion.core.planning.disjunctive import ClaimKey, Disjunction, DisjunctiveQP, Option, slack_form
+from companion.core.planning.hard import (
+    DEFAULT_MIN_SEPARATION_M, DEFAULT_OBSTACLE_INFLATION_M, HardSet, check_hard_fields as _check_hard_fields, hard_set,
+)
 from companion.core.planning.miqp import MIQP, MIQPBuilder, MIQPLayout
 from companion.core.planning.result import PlanResult
 from companion.core.planning.trajectory import TrajectoryVars, add_trajectory
@@ -72,8 +77,20 @@ class P3Problem:
     obstacles: Sequence[Cuboid] = ()
     margin: float = DEFAULT_MARGIN_M
     interference_polytope: str = "inscribed"  # "inscribed" (paper) or "circumscribed" (keep-out)
+    #: area box of every planned position (ENU m; z: the altitude floor and ceiling); None: unbounded
+    area_lo: Array | None = None
+    area_hi: Array | None = None
+    #: hard d_min from every peer's plan at every step; 0 switches it off
+    min_separation_m: float = DEFAULT_MIN_SEPARATION_M
+    #: obstacles grown by this (vehicle radius + tracking margin) and cleared along each segment
+    obstacle_inflation_m: float = DEFAULT_OBSTACLE_INFLATION_M
+    #: obstacles cleared along every segment; False: at the steps only, as the paper (eqs. P1_2–P1_3, P3_6–P3_7)
+    obstacle_segments: bool = True
+    #: every hard constraint loosened by this (m): the recovery plan's second stage
+    relax_m: float = 0.0
 
     def __post_init__(self) -> None:
+        _check_hard_fields(self)
         T = self.horizon
         if T < 1:
             raise ValueError(f"horizon must be >= 1, got {T}")
@@ -102,7 +119,24 @@ class P3Problem:
         return np.asarray(self.agent_state, float)
 
     def obstacle_halfspaces(self) -> list[tuple[Array, Array]]:
-        return [o.halfspaces() for o in self.obstacles]
+        """The obstacles as planned: inflated by `obstacle_inflation_m`, loosened by `relax_m`."""
+        return self.hard().halfspaces
+
+    def hard(self) -> HardSet:
+        return hard_set(self.agent_state, self.obstacles, self.obstacle_inflation_m, self.relax_m, self.area_lo,
+                        self.area_hi, {pid: np.asarray(p, float) for pid, p in self.peer_plans.items()},
+                        self.min_separation_m, self.obstacle_segments)
+
+    def relaxed(self, relax_m: float) -> "P3Problem":
+        return replace(self, relax_m=float(relax_m))
+
+    def recovery_form(self) -> DisjunctiveQP:
+        """`disjunctive.slack_form` of the hard constraints: least violation s* any plan must accept."""
+        return slack_form(p3_disjunctive(self, prune=False), relaxable_rows=self.hard_rows)
+
+    @property
+    def hard_rows(self) -> int:
+        return 3 * self.horizon if self.area_lo is not None and self.area_hi is not None else 0
 
     def miqp_form(self) -> tuple[MIQP, MIQPLayout]:
         miqp, layout = build_p3(self)
@@ -122,7 +156,7 @@ class P3Problem:
         peers = {pid: np.asarray(p, float) for pid, p in self.peer_plans.items()}
         score = self.weights.w3 * float(np.sum((positions[-1] - self.goal) ** 2)) + \
             float(sum(c for c in claims.values() if np.isfinite(c)))
-        return (verify.check_outside(self.obstacle_halfspaces(), positions, self.margin)
+        return (hard.check(self.hard(), positions, self.margin)
                 + verify.check_claims(positions, claims, self.margin, detection=self.detection_polytope(),
                                       target=np.asarray(self.target_prediction, float),
                                       keepout=self.keepout_polytope(), peers=peers)
@@ -174,9 +208,7 @@ def build_p3(problem: P3Problem) -> tuple[MIQP, P3Layout]:
                 if kt is not None:
                     interference[(tau, pid)] = kt
                     b.add_linear_cost(kt, w.w2)
-    for tau in range(T):
-        for o, (A, B) in enumerate(problem.obstacle_halfspaces()):
-            penalise_inside(b, f"obs{tau}.{o}", traj.position(tau), A, B, problem.margin, hard=True)
+    hard.add_to_miqp(b, traj, problem.hard(), problem.margin)
     if w.w3 > 0:
         b.add_squared_distance_cost(traj.states[T - 1, 0:3], problem.goal, w.w3)
     return b.build(), P3Layout(traj, detection, interference)
@@ -193,8 +225,9 @@ def count_events(problem: P3Problem, positions: Array) -> tuple[NDArray[np.int_]
     return det, inter
 
 
-def p3_disjunctive(problem: P3Problem) -> DisjunctiveQP:
-    """P3 as a disjunctive QP in the controls (see the module docstring)."""
+def p3_disjunctive(problem: P3Problem, prune: bool = True) -> DisjunctiveQP:
+    """P3 as a disjunctive QP in the controls (see the module docstring); the hard constraints' area rows
+    are the last `problem.hard_rows` rows of A0. `prune=False` keeps every face (the recovery form)."""
     T, w, eps = problem.horizon, problem.weights, problem.margin
     s0 = np.asarray(problem.agent_state, float)
     m = problem.model
@@ -239,7 +272,10 @@ def p3_disjunctive(problem: P3Problem) -> DisjunctiveQP:
                 can = np.nonzero(lo <= need)[0]
                 opts = [Option(w.w2, *empty)] + [Option(0.0, KG[l:l + 1], need[l:l + 1] - Ka[l:l + 1]) for l in can]
                 disj.append(Disjunction("interference", tau, f"int{tau}.{pid}", tuple(opts), peer=pid))
-    disj += obstacle_disjunctions(problem.obstacle_halfspaces(), a, G, p_lo, p_hi, eps)
+    rows, more = hard.disjunctive_parts(problem.hard(), a, G, p_lo, p_hi, eps, prune=prune)
+    disj += more
+    if rows is not None:
+        A0, lo0, hi0 = np.vstack([A0, rows[0]]), np.concatenate([lo0, rows[1]]), np.concatenate([hi0, rows[2]])
     u = np.full(n, problem.u_max)
     return DisjunctiveQP(H, f, r, -u, u, A0, lo0, hi0, tuple(disj))
 

@@ -85,3 +85,51 @@ def check_objective(claimed: float | None, score: float) -> list[str]:
     if claimed is not None and abs(score - claimed) > 1e-6 * max(1.0, abs(score)):
         return [f"objective {claimed:.9g} does not match the plan's score {score:.9g}"]
     return []
+
+
+def check_area(positions: Array, lo: Array, hi: Array) -> list[str]:
+    """Every position inside the area box (x, y, and the altitude floor and ceiling in z)."""
+    below = np.nonzero(np.any(positions < np.asarray(lo) - ABS_TOL, axis=1))[0]
+    above = np.nonzero(np.any(positions > np.asarray(hi) + ABS_TOL, axis=1))[0]
+    bad = sorted(set(below.tolist()) | set(above.tolist()))
+    return [f"outside the area (floor, ceiling or bounds) at steps {[k + 1 for k in bad]}"] if bad else []
+
+
+def check_separation(positions: Array, peers: Mapping[int, Array], K: Array, KC: Array, margin: float) -> list[str]:
+    """Outside each peer's keep-out polytope (K, KC) around its planned position at every step, by margin/2."""
+    problems = []
+    for pid in sorted(peers):
+        depth = np.atleast_1d(max_violation(K, KC, positions, np.asarray(peers[pid], float)))
+        bad = np.nonzero(depth < margin / 2)[0]
+        if bad.size:
+            problems.append(f"closer than the minimum separation to agent {pid} at steps {(bad + 1).tolist()}")
+    return problems
+
+
+def segment_hits_box(p0: Array, p1: Array, lo: Array, hi: Array) -> bool:
+    """Whether the closed segment p0 → p1 meets the closed box [lo, hi] (slab method)."""
+    p0, d = np.asarray(p0, float), np.asarray(p1, float) - np.asarray(p0, float)
+    t0, t1 = 0.0, 1.0
+    for ax in range(3):
+        if d[ax] == 0.0:
+            if p0[ax] < lo[ax] or p0[ax] > hi[ax]:
+                return False
+            continue
+        a, b = (lo[ax] - p0[ax]) / d[ax], (hi[ax] - p0[ax]) / d[ax]
+        t0, t1 = max(t0, min(a, b)), min(t1, max(a, b))
+        if t0 > t1:
+            return False
+    return True
+
+
+def check_segments(start: Array, positions: Array, boxes: Sequence[tuple[Array, Array]], margin: float) -> list[str]:
+    """No segment start → p_1 → … → p_T meets an (inflated) obstacle box grown by margin/2: an exact
+    geometric test, independent of the same-face condition the solver keeps."""
+    pts = np.vstack([np.asarray(start, float)[None, 0:3], positions])
+    problems = []
+    for o, (lo, hi) in enumerate(boxes):
+        lo_m, hi_m = np.asarray(lo) - margin / 2, np.asarray(hi) + margin / 2
+        bad = [k + 1 for k in range(len(positions)) if segment_hits_box(pts[k], pts[k + 1], lo_m, hi_m)]
+        if bad:
+            problems.append(f"segments to steps {bad} cross obstacle {o}")
+    return problems
