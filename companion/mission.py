@@ -106,6 +106,11 @@ class PlannerIn(Strict):
     # Deterministic (a time limit is not: lock-step replays need the same plans under any load) and the
     # same in the companion and the in-process experiment. 0: no budget (exact, to time_limit_s).
     qp_limit: Annotated[int, Field(ge=0, le=10_000_000)] = 60
+    #: hard minimum distance (m) from every peer's plan at every step (docs/planner.md); 0: off
+    min_separation_m: NonNeg = 5.0
+    #: obstacles are inflated by vehicle_radius_m + obstacle_margin_m (tracking margin) and cleared along each segment
+    vehicle_radius_m: NonNeg = 0.5
+    obstacle_margin_m: NonNeg = 1.0
 
 
 class EstimationIn(Strict):
@@ -167,7 +172,10 @@ class MissionIn(Strict):
         p, w = self.planner, self.planner.weights
         return PlannerSettings(self.agent_model(), p.horizon, self.agent_vehicle.v_max_m_s, self.agent_vehicle.u_max_n,
                                self.radar.range_m, Weights(w.w1, w.w2, w.w3), p.agent_goal, p.interference_polytope,
-                               p.backend, p.mip_gap, self.obstacle_cuboids(), p.qp_limit)
+                               p.backend, p.mip_gap, self.obstacle_cuboids(), p.qp_limit,
+                               area_lo=(self.area.min[0], self.area.min[1], max(self.area.min[2], self.safety.min_altitude_m)),
+                               area_hi=tuple(self.area.max), min_separation_m=p.min_separation_m,
+                               obstacle_inflation_m=p.vehicle_radius_m + p.obstacle_margin_m)
 
     def safety_limits(self) -> SafetyLimits:
         s = self.safety

@@ -60,6 +60,10 @@ class PlannerSettings:
     mip_gap: float = 1e-4
     obstacles: Sequence[Cuboid] = ()
     qp_limit: int = 0  # P3 work budget in node QPs (0: none), `[planner] qp_limit`
+    area_lo: Sequence[float] | None = None  # area box of planned positions, z: floor (docs/planner.md)
+    area_hi: Sequence[float] | None = None
+    min_separation_m: float = 5.0  # `[planner] min_separation_m`
+    obstacle_inflation_m: float = 1.5  # `[planner] vehicle_radius_m + obstacle_margin_m`
 
 
 def regularise_cov(cov: Array) -> Array:
@@ -128,6 +132,9 @@ def plan(
         agent_state=np.asarray(own_state, float), goal=np.asarray(goal, float),
         target_prediction=np.asarray(target_prediction, float), peer_plans=dict(peer_plans),
         obstacles=ps.obstacles, interference_polytope=ps.interference_polytope,
+        area_lo=None if ps.area_lo is None else np.asarray(ps.area_lo, float),
+        area_hi=None if ps.area_hi is None else np.asarray(ps.area_hi, float),
+        min_separation_m=ps.min_separation_m, obstacle_inflation_m=ps.obstacle_inflation_m,
     )
     return solve_p3(problem, backend=ps.backend, time_limit=time_limit, mip_gap=ps.mip_gap, warm_start=warm_start,
                     qp_limit=ps.qp_limit or None)
