@@ -336,3 +336,20 @@ def test_verification_catches_hard_violations():
     boxes = [(res.positions[0] + [1, -1, -1], res.positions[0] + [2, 1, 1])]
     straight = np.vstack([res.positions[0], res.positions[0] + [5, 0, 0], res.positions[0] + [10, 0, 0]])
     assert verify.check_segments(straight[0] - [5, 0, 0], straight, boxes, problem.margin)
+
+
+@pytest.mark.parametrize("limit", [1, 2, 5])
+def test_a_tiny_budget_still_returns_a_plan_that_keeps_the_hard_constraints(limit):
+    """Never nothing: a budget that ends before any incumbent runs the recovery search, whose plan
+    keeps every hard constraint when the problem is feasible (slack 0: status time_limit)."""
+    s0 = np.array([0.0, 0.0, 30.0, 12.0, 0.0, 0.0])
+    target = np.array([[12.0 * (k + 1) + 10, 0.0, 30.0] for k in range(5)])
+    walls = [Cuboid((17.0, -40.0, 0.0), (19.0, 40.0, 90.0)), Cuboid((40.0, -30.0, 0.0), (42.0, 30.0, 80.0))]
+    peer = {2: np.array([[10.0 + 8 * k, 6.0, 30.0] for k in range(5)])}
+    p = P3Problem(MODEL, 5, 20.0, 25.0, 20.0, Weights(1, 1, 1), s0, target[-1], target, peer, walls,
+                  area_lo=np.array([-50.0, -50.0, 5.0]), area_hi=np.array([200.0, 50.0, 100.0]))
+    res = solve_p3(p, qp_limit=limit)
+    assert res.usable, res.message
+    assert res.status in ("optimal", "time_limit", "recovery")
+    if res.status != "recovery":
+        assert p.check(res.positions, res.controls, {}, None) == []

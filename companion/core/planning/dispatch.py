@@ -58,10 +58,13 @@ def solve(problem: Problem, backend: str = DEFAULT_BACKEND, time_limit: float | 
     the disjunctive backend finds the least violation s* any plan must accept
     (`disjunctive.slack_form`, i.e. the largest worst-case separation and clearance) and plans
     with every hard constraint loosened by s*: status "recovery", usable, its message saying by
-    how much. The MIQP backends report "infeasible" there (the recovery form is disjunctive)."""
+    how much. The same search runs when the budget (`time_limit`, `qp_limit`, each stage its own)
+    ends without an incumbent: with s* = 0 that is a feasible plan, status "time_limit". The MIQP
+    backends report "infeasible" there (the recovery form is disjunctive)."""
     t0 = time.perf_counter()
     res = _solve_once(problem, backend, time_limit, mip_gap, warm_start, qp_limit)
-    if res.status != "infeasible" or not hasattr(problem, "recovery_form") or getattr(problem, "relax_m", 0.0) > 0:
+    no_plan = res.status == "infeasible" or (res.status == "time_limit" and not res.usable)
+    if not no_plan or not hasattr(problem, "recovery_form") or getattr(problem, "relax_m", 0.0) > 0:
         return res
     if backend_form(backend) != "disjunctive":
         return replace(res, message=res.message + " (a recovery plan needs the disjunctive form: backend 'bnb')")
@@ -78,6 +81,9 @@ def solve(problem: Problem, backend: str = DEFAULT_BACKEND, time_limit: float | 
     if not second.usable:
         return replace(res, message=f"{res.message}; recovery plan with slack {slack:.3f} m: {second.status} "
                        f"{second.message}", solve_time_s=time.perf_counter() - t0)
+    if slack <= 1e-6:  # feasible after all: the budget ran out before the search found it
+        return replace(second, status="time_limit", solve_time_s=time.perf_counter() - t0,
+                       message=f"{res.message}; feasible plan from the recovery search: {second.message}")
     return replace(second, status="recovery", solve_time_s=time.perf_counter() - t0,
                    message=f"hard constraints leave no plan ({res.message}); recovery plan violates them by at most "
                            f"{slack:.3f} m", extra={**second.extra, "recovery_slack_m": slack})
