@@ -122,9 +122,9 @@ class PlannerIn(Strict):
     # Deterministic (a time limit is not: lock-step replays need the same plans under any load) and the
     # same in the companion and the in-process experiment. 0: no budget (exact, to time_limit_s).
     qp_limit: Annotated[int, Field(ge=0, le=10_000_000)] = D.QP_LIMIT
-    # hard minimum distance (m) from every peer's plan at every step (docs/planner.md); 0: off
+    #: hard minimum distance (m) from every peer's plan at every step (docs/planner.md); 0: off
     min_separation_m: NonNeg = D.MIN_SEPARATION_M
-    # obstacles are inflated by vehicle_radius_m + obstacle_margin_m (tracking margin) and cleared along each segment
+    #: obstacles are inflated by vehicle_radius_m + obstacle_margin_m (tracking margin) and cleared along each segment
     vehicle_radius_m: NonNeg = D.VEHICLE_RADIUS_M
     obstacle_margin_m: NonNeg = D.OBSTACLE_MARGIN_M
 
