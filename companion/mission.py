@@ -36,7 +36,8 @@ PosVec3 = Annotated[list[Positive], Field(min_length=3, max_length=3)]
 PosVec6 = Annotated[list[Positive], Field(min_length=6, max_length=6)]
 
 #: top-level scenario keys that only a simulation reads
-SCENARIO_ONLY_KEYS = ("schema_version", "description", "seed", "duration_steps", "agents", "bridge", "sitl")
+SCENARIO_ONLY_KEYS = ("schema_version", "description", "seed", "duration_steps", "agents", "bridge", "sitl",
+                      "target_behaviour")
 
 
 class ConfigError(ValueError):

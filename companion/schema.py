@@ -107,6 +107,8 @@ class Estimate(_Message):
     detected: bool
     motion_model: Literal["p1", "cv"] = "p1"
     degenerate: bool = False  # all particle weights were zero; the predicted prior was published
+    #: motion-hypothesis probabilities after the update (companion.core.estimation.imm); None: one model
+    model_probabilities: dict[Literal["p1", "cv", "manoeuvre", "land"], NonNeg] | None = None
 
     @model_validator(mode="after")
     def _covariance(self) -> "Estimate":
@@ -117,6 +119,9 @@ class Estimate(_Message):
             for j in range(i):
                 if abs(P[i][j] - P[j][i]) > 1e-6 * (1.0 + abs(P[i][j])):
                     raise ValueError(f"covariance_enu is not symmetric at [{i}][{j}]")
+        mp = self.model_probabilities
+        if mp is not None and (not mp or abs(sum(mp.values()) - 1.0) > 1e-6):
+            raise ValueError(f"model_probabilities must sum to 1, got {sum(mp.values()) if mp else 'none'}")
         return self
 
 

@@ -185,6 +185,7 @@ class SimKeysIn(_Strict):
     agents: Annotated[tuple[AgentIn, ...], Field(min_length=1)]
     bridge: BridgeIn = BridgeIn()
     sitl: dict[str, object] = {}
+    target_behaviour: dict[str, object] = {}  # sim_bridge.target_behaviour.TargetBehaviourIn, read by the runner
 
 
 def load_scenario(path: str | Path) -> Scenario:

@@ -24,6 +24,7 @@ from companion.core.models import PointMassModel
 from companion.core.planning.p3 import Weights
 from companion import mission as _mission
 from companion.instances import format_validation_error
+from sim_bridge.target_behaviour import TargetBehaviourIn
 
 SCHEMA_VERSION = 1
 
@@ -79,6 +80,7 @@ class ScenarioIn(StrictModel):
     planner: PlannerIn = PlannerIn()
     estimation: EstimationIn = EstimationIn()
     obstacles: list[ObstacleIn] = []
+    target_behaviour: TargetBehaviourIn = TargetBehaviourIn()  # simulation only (sim_bridge.target_behaviour)
 
     @model_validator(mode="after")
     def _ids(self) -> "ScenarioIn":

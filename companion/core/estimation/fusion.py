@@ -95,3 +95,36 @@ def fuse_chain(estimates: Iterable[tuple[int, Array, Array]]) -> tuple[Array, Ar
     for _, m, P in ordered[1:]:
         mean, cov, _ = covariance_intersection(mean, cov, np.asarray(m, float), np.asarray(P, float))
     return mean, cov
+
+
+def fuse_model_probabilities(p1: Array, p2: Array, omega: float, floor: float = 1e-3) -> Array:
+    """Model probabilities fused with the CI weight ω: p ∝ p₁^ω p₂^(1−ω).
+
+    Covariance intersection (eq. fusion1) is the normalised weighted geometric mean of the two
+    Gaussians; the same pooling of the discrete model distributions keeps the two consistent:
+    the agent whose estimate CI trusts more also decides more of the model probabilities.
+    Entries are floored first, so one agent's zero cannot veto a model.
+    """
+    a = np.maximum(np.asarray(p1, float), floor)
+    b = np.maximum(np.asarray(p2, float), floor)
+    log_p = omega * np.log(a / a.sum()) + (1.0 - omega) * np.log(b / b.sum())
+    q = np.exp(log_p - np.max(log_p))
+    return q / q.sum()
+
+
+def fuse_chain_with_models(estimates: Iterable[tuple[int, Array, Array, Array]]) -> tuple[Array, Array, Array]:
+    """`fuse_chain` over (id, μ, P, model probabilities); returns (μ, P, fused model probabilities).
+
+    The Gaussians fuse exactly as in `fuse_chain`; each link's ω also pools the model
+    probabilities (`fuse_model_probabilities`). Raises ValueError on an empty set.
+    """
+    ordered = sorted(estimates, key=lambda e: e[0])
+    if not ordered:
+        raise ValueError("no estimates to fuse")
+    _, mean, cov, probs = ordered[0]
+    mean, cov, probs = np.asarray(mean, float), np.asarray(cov, float), np.asarray(probs, float)
+    probs = probs / probs.sum()
+    for _, m, P, p in ordered[1:]:
+        mean, cov, omega = covariance_intersection(mean, cov, np.asarray(m, float), np.asarray(P, float))
+        probs = fuse_model_probabilities(probs, np.asarray(p, float), omega)
+    return mean, cov, probs

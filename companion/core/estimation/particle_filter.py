@@ -5,8 +5,16 @@ particle is its likelihood g(y | x, s):
 - detected: N(y; h(x, s), Σ) inside the sensing sphere, 0 outside;
 - not detected: 0 inside, 1 outside ("negative information").
 Weights are kept in log space, so a far measurement cannot underflow every
-weight; a genuinely degenerate update (every weight zero) falls back to the
-predicted particles with uniform weights and says so.
+weight.
+
+A detection far from every predicted particle (nearest Mahalanobis² beyond a gate, or
+no particle inside the agent's sphere) means the motion model has lost the target, not
+that the return is false: with `Reseed` set, part of the set is drawn from the
+measurement itself (radar model inverted around the agent with its noise Σ, velocities
+from the prior), a measurement-born component whose mass is its evidence against the
+predicted one's (`mixture_update`). So a real return is never discarded. An update with
+no detection that zeroes every weight (negative information everywhere) still falls
+back to the predicted particles with uniform weights and says so.
 """
 from __future__ import annotations
 
@@ -31,6 +39,36 @@ class FilterResult:
     degenerate: bool  # True when every weight was zero and the predicted prior was kept
     effective_sample_size: float
     detected: bool
+    reseeded: int = 0  # particles drawn from the measurement this step (0: the model explained it)
+
+
+@dataclass(frozen=True)
+class Reseed:
+    """When a detection counts as far from every particle, and how the set is re-seeded from it.
+
+    gate: Mahalanobis² (in measurement space, Σ) of the nearest predicted particle beyond
+        which the return is "far"; 21.1 is the χ²₃ 0.9999 quantile, so a consistent model
+        re-seeds about once in 10⁴ detections per particle set.
+    fraction: share of the particle count drawn from the measurement.
+    prior_mass: α, the prior probability that the motion model lost the target (the
+        born component's prior weight).
+    velocity_sd_m_s: spread added to the prior's velocity covariance for born particles.
+    """
+
+    gate: float = 21.1
+    fraction: float = 0.5
+    prior_mass: float = 0.05
+    velocity_sd_m_s: float = 3.0
+
+    def __post_init__(self) -> None:
+        if not (self.gate > 0 and np.isfinite(self.gate)):
+            raise ValueError(f"reseed gate must be positive, got {self.gate}")
+        if not (0.0 < self.fraction <= 1.0):
+            raise ValueError(f"reseed fraction must be in (0, 1], got {self.fraction}")
+        if not (0.0 < self.prior_mass < 1.0):
+            raise ValueError(f"reseed prior_mass must be in (0, 1), got {self.prior_mass}")
+        if not (self.velocity_sd_m_s >= 0 and np.isfinite(self.velocity_sd_m_s)):
+            raise ValueError(f"reseed velocity_sd_m_s must be >= 0, got {self.velocity_sd_m_s}")
 
 
 def sample_gaussian(mean: Array, cov: Array, n: int, rng: np.random.Generator) -> Array:
@@ -47,6 +85,12 @@ def predict(particles: Array, model: PointMassModel, control: Array, Q: Array, r
     return moved + sample_gaussian(np.zeros(6), Q, particles.shape[0], rng)
 
 
+def measurement_mahalanobis(particles: Array, measurement: Array, agent_pos: Array, Sigma: Array) -> Array:
+    """(y − h(x, s))ᵀ Σ⁻¹ (y − h(x, s)) per particle, azimuth residual wrapped."""
+    res = radar.residual(np.asarray(measurement, float), radar.measure(particles[:, 0:3], agent_pos))
+    return np.einsum("ni,ij,nj->n", res, np.linalg.inv(Sigma), res)
+
+
 def log_likelihood(
     particles: Array, measurement: Array | None, agent_pos: Array, radius: float, Sigma: Array
 ) -> Array:
@@ -55,11 +99,112 @@ def log_likelihood(
     inside = radar.detected(pos, agent_pos, radius)
     if measurement is None:
         return np.where(inside, -np.inf, 0.0)
-    res = radar.residual(np.asarray(measurement, float), radar.measure(pos, agent_pos))
-    Sinv = np.linalg.inv(Sigma)
-    mahal = np.einsum("ni,ij,nj->n", res, Sinv, res)
+    mahal = measurement_mahalanobis(particles, measurement, agent_pos, Sigma)
     ll = -0.5 * mahal - 0.5 * np.log(np.linalg.det(2.0 * np.pi * Sigma))
     return np.where(inside, ll, -np.inf)
+
+
+def is_far(particles: Array, measurement: Array, agent_pos: Array, radius: float, Sigma: Array, gate: float) -> bool:
+    """True when no particle inside the sphere lies within the gate of the measurement."""
+    inside = radar.detected(particles[:, 0:3], agent_pos, radius)
+    if not inside.any():
+        return True
+    return bool(np.min(measurement_mahalanobis(particles[inside], measurement, agent_pos, Sigma)) > gate)
+
+
+def particles_from_measurement(
+    measurement: Array, agent_pos: Array, Sigma: Array, radius: float, n: int,
+    velocity_mean: Array, velocity_cov: Array, rng: np.random.Generator,
+) -> Array:
+    """n states drawn from the radar model inverted around the agent (eq. measurement_model).
+
+    [ρ, θ, φ] ~ N(y, Σ) (ρ kept in [0, R]: the target was detected, φ reflected into [0, π]),
+    positions by `radar.invert`; velocities ~ N(velocity_mean, velocity_cov).
+    """
+    y = np.asarray(measurement, float)
+    draws = y + sample_gaussian(np.zeros(3), Sigma, n, rng)
+    draws[:, 0] = np.clip(draws[:, 0], 0.0, radius)
+    draws[:, 1] = radar.wrap_angle(draws[:, 1])
+    phi = np.abs(draws[:, 2])
+    draws[:, 2] = np.where(phi > np.pi, 2.0 * np.pi - phi, phi)
+    out = np.empty((n, 6))
+    out[:, 0:3] = radar.invert(draws, agent_pos)
+    out[:, 3:6] = sample_gaussian(velocity_mean, velocity_cov, n, rng)
+    return out
+
+
+def _logsumexp(a: Array) -> float:
+    top = float(np.max(a))
+    if not np.isfinite(top):
+        return -np.inf
+    return top + float(np.log(np.sum(np.exp(a - top))))
+
+
+@dataclass(frozen=True)
+class MixtureUpdate:
+    """Posterior of a mixture of predicted particle sets (one per motion hypothesis), maybe with a born set."""
+
+    particles: Array  # (n, 6) every predicted (and born) particle
+    weights: Array  # (n,) normalised
+    model_probabilities: Array  # (M,) posterior probability of each hypothesis given y
+    log_evidence: Array  # (M,) log p(y | hypothesis m, y_1:t-1), particle estimate
+    degenerate: bool
+    reseeded: int
+
+
+def mixture_update(
+    predicted: list[Array], prior_probabilities: Array, measurement: Array | None, agent_pos: Array,
+    radius: float, Sigma: Array, rng: np.random.Generator, reseed: Reseed | None = None,
+) -> MixtureUpdate:
+    """Measurement update (eq. update) of the predictive Σ_m c_m p_m(x), each p_m a particle set.
+
+    Particle i of set m weighs c_m g(y | x_i) / n_m, so the posterior model probability is
+    c_m Λ_m / Σ c_k Λ_k with Λ_m = mean_i g(y | x_i^m) the model's evidence. With `reseed` and a
+    far detection (`is_far` over every set), a born set of ⌈fraction·n⌉ particles drawn from
+    the measurement (`particles_from_measurement`) joins with uniform weights and total mass
+    β = α Λ_b / (α Λ_b + (1 − α) Σ c_m Λ_m), where Λ_b = N(0; 0, 2Σ) is the evidence of a
+    measurement under a component that is itself the measurement's density. A far return
+    has Σ c_m Λ_m ≈ 0, so β ≈ 1 and the posterior follows the return.
+    """
+    c = np.asarray(prior_probabilities, float)
+    lls = [log_likelihood(x, measurement, agent_pos, radius, Sigma) for x in predicted]
+    log_ev = np.array([_logsumexp(ll) - np.log(ll.shape[0]) for ll in lls])
+    with np.errstate(divide="ignore"):
+        log_c = np.log(c)
+    log_joint = log_c + log_ev  # log c_m Λ_m
+    log_z = _logsumexp(log_joint)
+    parts = [x for x in predicted]
+    logw = [log_c[m] - np.log(x.shape[0]) + lls[m] for m, x in enumerate(predicted)]
+    born = 0
+    pool = np.vstack(predicted)
+    if reseed is not None and measurement is not None and is_far(pool, measurement, agent_pos, radius, Sigma,
+                                                                  reseed.gate):
+        n_total = sum(x.shape[0] for x in predicted) // len(predicted)
+        born = max(1, int(np.ceil(reseed.fraction * n_total)))
+        prior_w = np.concatenate([np.full(x.shape[0], c[m] / x.shape[0]) for m, x in enumerate(predicted)])
+        _, prior_cov = eap(pool, prior_w / prior_w.sum())
+        prior_mean = (prior_w / prior_w.sum()) @ pool
+        vcov = prior_cov[3:6, 3:6] + reseed.velocity_sd_m_s**2 * np.eye(3)
+        new = particles_from_measurement(measurement, agent_pos, Sigma, radius, born, prior_mean[3:6], vcov, rng)
+        log_ev_b = -0.5 * float(np.log(np.linalg.det(2.0 * np.pi * 2.0 * Sigma)))
+        a = np.log(reseed.prior_mass)
+        log_mass_b = a + log_ev_b
+        log_mass_p = np.log1p(-reseed.prior_mass) + log_z
+        log_norm = np.logaddexp(log_mass_b, log_mass_p)
+        beta_log = log_mass_b - log_norm
+        logw = [lw + (np.log1p(-reseed.prior_mass) - log_norm) for lw in logw]
+        parts.append(new)
+        logw.append(np.full(born, beta_log - np.log(born)))
+    particles = np.vstack(parts)
+    weights, degenerate = normalise(np.concatenate(logw))
+    if degenerate:  # every weight zero and nothing born: keep the predictive mixture
+        weights = np.concatenate([np.full(x.shape[0], c[m] / x.shape[0]) for m, x in enumerate(predicted)])
+        weights = weights / weights.sum()
+    if np.isfinite(log_z):
+        post = np.exp(log_joint - log_z)
+    else:
+        post = c / c.sum()
+    return MixtureUpdate(particles, weights, post, log_ev, degenerate, born)
 
 
 def normalise(log_weights: Array) -> tuple[Array, bool]:
@@ -80,9 +225,9 @@ def eap(particles: Array, weights: Array) -> tuple[Array, Array]:
     return mean, 0.5 * (cov + cov.T)
 
 
-def systematic_resample(weights: Array, rng: np.random.Generator) -> NDArray[np.intp]:
-    """Indices of a systematic resample (one uniform draw, low variance)."""
-    n = weights.shape[0]
+def systematic_resample(weights: Array, rng: np.random.Generator, n: int | None = None) -> NDArray[np.intp]:
+    """n indices (default: as many as weights) of a systematic resample (one uniform draw, low variance)."""
+    n = weights.shape[0] if n is None else n
     positions = (rng.random() + np.arange(n)) / n
     cumulative = np.cumsum(weights)
     cumulative[-1] = 1.0
@@ -99,14 +244,21 @@ def filter_step(
     radius: float,
     Sigma: Array,
     rng: np.random.Generator,
+    reseed: Reseed | None = None,
 ) -> FilterResult:
-    """Predict, weight, estimate, resample: one step of the bootstrap filter."""
+    """Predict, weight, estimate, resample: one step of the bootstrap filter (re-seeding a far return)."""
     predicted = predict(particles, model, control, Q, rng)
-    weights, degenerate = normalise(log_likelihood(predicted, measurement, agent_pos, radius, Sigma))
-    mean, cov = eap(predicted, weights)
-    ess = float(1.0 / np.sum(weights**2))
-    resampled = predicted[systematic_resample(weights, rng)]
-    return FilterResult(mean, cov, resampled, degenerate, ess, measurement is not None)
+    if reseed is None:  # the paper's bootstrap filter, exactly
+        weights, degenerate = normalise(log_likelihood(predicted, measurement, agent_pos, radius, Sigma))
+        mean, cov = eap(predicted, weights)
+        ess = float(1.0 / np.sum(weights**2))
+        resampled = predicted[systematic_resample(weights, rng)]
+        return FilterResult(mean, cov, resampled, degenerate, ess, measurement is not None)
+    up = mixture_update([predicted], np.ones(1), measurement, agent_pos, radius, Sigma, rng, reseed)
+    mean, cov = eap(up.particles, up.weights)
+    ess = float(1.0 / np.sum(up.weights**2))
+    resampled = up.particles[systematic_resample(up.weights, rng, particles.shape[0])]
+    return FilterResult(mean, cov, resampled, up.degenerate, ess, measurement is not None, up.reseeded)
 
 
 @dataclass
@@ -119,6 +271,7 @@ class GaussianResetFilter:
     Sigma: Array
     radius: float
     n_particles: int = 1500
+    reseed: Reseed | None = None  # None: the paper's bootstrap filter, a far return is lost
 
     def __post_init__(self) -> None:
         if self.n_particles < 10:
@@ -135,5 +288,6 @@ class GaussianResetFilter:
     ) -> FilterResult:
         particles = sample_gaussian(prior_mean, prior_cov, self.n_particles, rng)
         return filter_step(
-            particles, self.model, control, self.Q, measurement, agent_pos, self.radius, self.Sigma, rng
+            particles, self.model, control, self.Q, measurement, agent_pos, self.radius, self.Sigma, rng,
+            self.reseed,
         )

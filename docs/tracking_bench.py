@@ -1,0 +1,283 @@
+"""Closed-loop tracking bench for docs/tracking.md: the paper's filter against the IMM filter, same loop, same seeds.
+
+    python docs/tracking_bench.py config/scenarios/robust_evasive.toml --seeds 0-9 [--filter main,imm] [--json out.json]
+
+The loop is the in-process experiment's (sim_bridge.experiment.runner, same random
+streams, P3 by the scenario's backend), with the target's behaviour from the scenario's
+``[target_behaviour]`` table (sim_bridge.target_behaviour) and one estimator swapped:
+
+* ``main`` – the paper's bootstrap filter with the P1 model toward `target.goal_m`
+  (a zero-input transition and the near-constant-velocity prediction when the goal is withheld);
+* ``imm``  – `companion.core.estimation.imm.IMMFilter` (p1 / cv / manoeuvre, re-seeding), model
+  probabilities fused with the CI weights, the mixture prediction, and the goal estimated from the
+  candidates (`companion.core.estimation.goal`) when it is withheld.
+
+Metrics per run: mean tracking error after interception (first detection on), share of steps with a
+detection, steps to re-acquire after the manoeuvre (from the first step after the manoeuvre with error > R
+to the first step from which it stays ≤ R for 3 steps; 0 when the error never exceeds R after it, "never"
+when it does not come back), whether the track was lost (error > R for 5 consecutive steps after interception).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from companion.core import radar
+from companion.core.estimation import goal as goal_est
+from companion.core.estimation.fusion import fuse_chain, fuse_chain_with_models
+from companion.core.estimation.imm import Belief, IMMFilter, default_hypotheses, predict_mixture
+from companion.core.estimation.particle_filter import (
+    GaussianResetFilter, eap, log_likelihood, normalise, sample_gaussian,
+)
+from companion.core.estimation.prediction import predict_trajectory
+from companion.core.metrics import consecutive_jammed, detections_sphere
+from companion.core.models import PointMassModel
+from companion.core.planning.p3 import P3Problem, solve_p3
+from companion.pipeline import shifted_controls
+from sim_bridge import target_behaviour as tb
+from sim_bridge.experiment.runner import _first_control_p1, _Plan, constant_velocity_plan, regularise_cov
+from sim_bridge.experiment.scenario import ScenarioIn, apply_overrides, read_toml, scenario_from_dict
+
+LOST_STEPS = 5
+REACQUIRED_STEPS = 3
+
+
+@dataclass
+class Run:
+    errors: list[float] = field(default_factory=list)
+    detected_any: list[bool] = field(default_factory=list)
+    detections: list[int] = field(default_factory=list)
+    reseeds: int = 0
+    degenerate: int = 0
+    manoeuvre_step: int | None = None
+    model_probabilities: list[list[float]] = field(default_factory=list)
+    goal_probabilities: list[list[float]] = field(default_factory=list)
+
+
+def manoeuvre_step(sc: ScenarioIn, landed_step: int | None) -> int | None:
+    b = sc.target_behaviour
+    if sc.target.failsafe_jammed_steps is not None:
+        return landed_step
+    if b.kind == "goal_switch":
+        return b.switch_step
+    if b.kind in ("evasive", "loiter"):
+        return b.start_step
+    return 0 if not b.goal_known else None
+
+
+def run(sc: ScenarioIn, estimator: str) -> Run:
+    N, T, dt, K, R = len(sc.agents), sc.planner.horizon, sc.dt_s, sc.duration_steps, sc.radar.range_m
+    Sigma, Q = np.diag(sc.radar.Sigma_diag), np.diag(sc.target.Q_diag)
+    tmodel, amodel = sc.target_model(), sc.agent_model()
+    tv, av, beh = sc.target.vehicle, sc.agent_vehicle, sc.target_behaviour
+    true_goal = np.asarray(sc.target.goal_m, float)
+    known_goal = true_goal if beh.goal_known else None
+    candidates = np.asarray(beh.goal_candidates_m, float).reshape(-1, 3)
+
+    root = np.random.SeedSequence(sc.seed)
+    target_ss, agents_ss = root.spawn(2)
+    behaviour_rng = np.random.default_rng(root.spawn(1)[0])
+    target_rng = np.random.default_rng(target_ss)
+    children = agents_ss.spawn(N)
+    radar_rngs = [np.random.default_rng(c.spawn(2)[0]) for c in children]
+    filter_rngs = [np.random.default_rng(c.spawn(2)[1]) for c in children]
+
+    main_filt = GaussianResetFilter(tmodel, Q, Sigma, R, sc.estimation.particles)
+    believed = known_goal if known_goal is not None else (candidates[0] if len(candidates) else None)
+    hyps = default_hypotheses(tmodel, Q, tv.u_max_n, with_p1=believed is not None)
+    imm = IMMFilter(hyps, Sigma, R, sc.estimation.particles)
+    goal_p = np.full(len(candidates), 1.0 / max(1, len(candidates)))
+    cv_model = PointMassModel(dt, 0.0, tmodel.mass)
+
+    mu0, P0 = np.asarray(sc.target.mu0, float), np.diag(sc.target.P0_diag)
+    x = sample_gaussian(mu0, P0, 1, target_rng)[0]
+    S = sc.agent_states()
+    belief = Belief(mu0.copy(), P0.copy(), imm.initial_probabilities())
+    prev_mean = mu0.copy()
+    u_pred_first = np.zeros(3)  # main: P1's first predicted control
+    model_controls = np.zeros((len(hyps), 3))
+    target_control, applied = np.zeros(3), np.zeros((N, 3))
+    plans: list[_Plan | None] = [None] * N
+    solved: list[np.ndarray | None] = [None] * N
+    landing_goal, landed_step = None, None
+    jam_history: list[bool] = []
+    out = Run()
+
+    for t in range(K):
+        if t > 0:
+            x = tmodel.step(x, target_control) + sample_gaussian(np.zeros(6), Q, 1, target_rng)[0]
+            S = amodel.step(S, applied)
+        agent_pos = S[:, 0:3]
+        ys = [radar.simulate(x[0:3], agent_pos[j], R, Sigma, radar_rngs[j]) for j in range(N)]
+
+        if estimator == "main":
+            local = []
+            for j in range(N):
+                if t == 0:
+                    pts = sample_gaussian(belief.mean, belief.cov, main_filt.n_particles, filter_rngs[j])
+                    w, _ = normalise(log_likelihood(pts, ys[j], agent_pos[j], R, Sigma))
+                    m, P = eap(pts, w)
+                else:
+                    r = main_filt.step(belief.mean, belief.cov, u_pred_first, ys[j], agent_pos[j], filter_rngs[j])
+                    out.degenerate += int(r.degenerate)
+                    m, P = r.mean, r.cov
+                local.append((j + 1, m, regularise_cov(P)[0]))
+            fm, fP = fuse_chain(local)
+            belief = Belief(fm, fP, belief.model_probabilities)
+            if known_goal is not None and sc.estimation.target_model == "p1":
+                u_pred, _ = _first_control_p1(sc, fm, known_goal, sc.planner.backend)
+                pred_means, _ = predict_trajectory(tmodel, fm, fP, u_pred, Q)
+            else:  # pipeline.target_controls / predict_target: zero input in the filter, cv prediction
+                u_pred = np.zeros((T, 3))
+                pred_means, _ = predict_trajectory(cv_model, fm, fP, u_pred, 4.0 * Q)
+            u_pred_first = u_pred[0]
+        else:
+            local4, sets = [], []
+            for j in range(N):
+                if t == 0:
+                    r = imm.initial_update(belief, ys[j], agent_pos[j], filter_rngs[j])
+                else:
+                    prior_j = Belief(belief.mean, belief.cov, belief.model_probabilities, agent_sets[j])
+                    r = imm.step(prior_j, model_controls, ys[j], agent_pos[j], filter_rngs[j])
+                out.reseeds += int(r.reseeded > 0)
+                out.degenerate += int(r.degenerate)
+                local4.append((j + 1, r.mean, regularise_cov(r.cov)[0], r.model_probabilities))
+                sets.append(r.model_particles)
+            agent_sets = sets
+            fm, fP, fp = fuse_chain_with_models(local4)
+            belief = Belief(fm, fP, fp)
+            out.model_probabilities.append(fp.tolist())
+            if known_goal is None and len(candidates):
+                if t > 0:
+                    u_k = np.array([_first_control_p1(sc, prev_mean, g, sc.planner.backend)[0][0] for g in candidates])
+                    v_k = goal_est.p1_velocities(tmodel, prev_mean, u_k)
+                    ll = goal_est.goal_log_likelihood(fm[3:6], fP[3:6, 3:6], v_k, Q[3:6, 3:6])
+                    goal_p = goal_est.update_goal_probabilities(goal_p, ll)
+                believed, _ = goal_est.believed_goal(candidates, goal_p)
+                out.goal_probabilities.append(goal_p.tolist())
+            controls = np.zeros((len(hyps), T, 3))
+            if believed is not None:
+                controls[0], _ = _first_control_p1(sc, fm, believed, sc.planner.backend)
+            mix = predict_mixture(hyps, fm, fP, fp, controls)
+            pred_means = mix.means
+            model_controls = controls[:, 0, :]
+        prev_mean = belief.mean.copy()
+        target_prediction = pred_means[:, 0:3]
+        agent_goal = target_prediction[-1] if sc.planner.agent_goal == "target_prediction" or known_goal is None \
+            else known_goal
+
+        new_plans: list[_Plan | None] = [None] * N
+        for j in range(N):
+            peers = {}
+            for i in range(N):
+                if i == j:
+                    continue
+                if i < j and new_plans[i] is not None:
+                    peers[i + 1] = new_plans[i].positions  # type: ignore[union-attr]
+                else:
+                    prev = plans[i]
+                    peers[i + 1] = (prev.shifted(dt) if prev is not None else constant_velocity_plan(S[i], T, dt)).positions
+            problem = P3Problem(model=amodel, horizon=T, v_max=av.v_max_m_s, u_max=av.u_max_n, radius=R,
+                                weights=sc.weights(), agent_state=S[j], goal=np.asarray(agent_goal, float),
+                                target_prediction=target_prediction, peer_plans=peers,
+                                obstacles=sc.obstacle_cuboids(), interference_polytope=sc.planner.interference_polytope)
+            res = solve_p3(problem, backend=sc.planner.backend, time_limit=sc.planner.time_limit_s,
+                           mip_gap=sc.planner.mip_gap, qp_limit=sc.planner.qp_limit or None,
+                           warm_start=shifted_controls(solved[j], T))
+            solved[j] = res.controls if res.usable else None
+            if res.usable:
+                new_plans[j] = _Plan(np.asarray(res.positions), np.asarray(res.velocities), np.asarray(res.controls))
+            else:
+                prev = plans[j]
+                new_plans[j] = prev.shifted(dt) if prev is not None else constant_velocity_plan(S[j], T, dt)
+        plans = new_plans
+        applied = np.array([p.controls[0] for p in plans])  # type: ignore[union-attr]
+
+        det = detections_sphere(x[0:3], agent_pos, R)
+        jam_history.append(bool(det.any()))
+        k_fs = sc.target.failsafe_jammed_steps
+        if k_fs is not None and landing_goal is None and consecutive_jammed(jam_history) >= k_fs:
+            landed_step, landing_goal = t, np.array([x[0], x[1], sc.area.min[2]])
+        g = tb.goal_at(beh, t, x, true_goal) if landing_goal is None else landing_goal
+        u_target, _ = _first_control_p1(sc, x, g, sc.planner.backend)
+        target_control = tb.perturb_control(beh, t, u_target[0], tv.u_max_n, behaviour_rng) \
+            if landing_goal is None else u_target[0]
+
+        out.errors.append(float(np.linalg.norm(belief.mean[0:3] - x[0:3])))
+        out.detected_any.append(bool(det.any()))
+        out.detections.append(int(det.sum()))
+    out.manoeuvre_step = manoeuvre_step(sc, landed_step)
+    return out
+
+
+def summarise(r: Run, R: float) -> dict[str, float | int | None]:
+    err = np.asarray(r.errors)
+    first = int(np.argmax(r.detected_any)) if any(r.detected_any) else None
+    after = err[first:] if first is not None else np.array([])
+    lost = False
+    run_len = 0
+    for e in after:
+        run_len = run_len + 1 if e > R else 0
+        lost = lost or run_len >= LOST_STEPS
+    reacq: int | None = 0  # no loss after the manoeuvre
+    if r.manoeuvre_step is not None:
+        over = [t for t in range(r.manoeuvre_step, len(err)) if err[t] > R]
+        if over:
+            t0 = over[0]
+            reacq = next((t - t0 for t in range(t0 + 1, len(err) - REACQUIRED_STEPS + 1)
+                          if np.all(err[t:t + REACQUIRED_STEPS] <= R)), None)
+    else:
+        reacq = None
+    return {
+        "error_after_interception_m": float(after.mean()) if after.size else None,
+        "share_steps_detected": float(np.mean(r.detected_any)),
+        "detections_per_step": float(np.mean(r.detections)),
+        "reacquire_steps": reacq, "lost": int(lost), "reseed_updates": r.reseeds, "degenerate_updates": r.degenerate,
+        "manoeuvre_step": r.manoeuvre_step,
+    }
+
+
+def _seeds(text: str) -> list[int]:
+    if "-" in text:
+        a, b = text.split("-")
+        return list(range(int(a), int(b) + 1))
+    return [int(s) for s in text.split(",")]
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("scenario")
+    ap.add_argument("--seeds", default="0-9")
+    ap.add_argument("--filter", default="main,imm")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    ap.add_argument("--json", default=None)
+    a = ap.parse_args(argv)
+    raw = read_toml(a.scenario)
+    results: dict[str, list[dict[str, float | int | None]]] = {}
+    for est in a.filter.split(","):
+        results[est] = []
+        for seed in _seeds(a.seeds):
+            sc = scenario_from_dict(apply_overrides(raw, [*a.set, f"seed={seed}"]), a.scenario)
+            results[est].append(summarise(run(sc, est), sc.radar.range_m))
+    for est, rows in results.items():
+        def col(k: str) -> list[float]:
+            return [float(r[k]) for r in rows if r[k] is not None]  # type: ignore[arg-type]
+        e, re_ = col("error_after_interception_m"), col("reacquire_steps")
+        print(f"{a.scenario} {est}: error after interception {np.mean(e):.1f} ± {np.std(e):.1f} m "
+              f"(median {np.median(e):.1f}); steps detected {np.mean(col('share_steps_detected')):.2f}; "
+              f"detections/step {np.mean(col('detections_per_step')):.2f}; "
+              f"re-acquire {np.mean(re_) if re_ else float('nan'):.1f} steps ({len(rows) - len(re_)} never); "
+              f"lost {int(sum(col('lost')))}/{len(rows)}; reseed updates {int(sum(col('reseed_updates')))}; "
+              f"degenerate {int(sum(col('degenerate_updates')))}")
+    if a.json:
+        with open(a.json, "w") as fh:
+            json.dump(results, fh, indent=1)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
