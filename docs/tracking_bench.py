@@ -9,8 +9,9 @@ streams, P3 by the scenario's backend), with the target's behaviour from the sce
 * ``main`` – the paper's bootstrap filter with the P1 model toward `target.goal_m`
   (a zero-input transition and the near-constant-velocity prediction when the goal is withheld);
 * ``imm``  – `companion.core.estimation.imm.IMMFilter` (p1 / cv / manoeuvre, re-seeding), model
-  probabilities fused with the CI weights, the mixture prediction, and the goal estimated from the
-  candidates (`companion.core.estimation.goal`) when it is withheld.
+  probabilities fused with the CI weights, the mixture prediction, and, when the goal is withheld, one
+  p1 hypothesis per candidate goal (``--goal branches``) or the candidates' velocity likelihood
+  (``--goal velocity``, `companion.core.estimation.goal`) with p1 toward the most probable one.
 
 Metrics per run: mean tracking error after interception (first detection on), share of steps with a
 detection, steps to re-acquire after the manoeuvre (from the first step after the manoeuvre with error > R
@@ -29,7 +30,7 @@ import numpy as np
 from companion.core import radar
 from companion.core.estimation import goal as goal_est
 from companion.core.estimation.fusion import fuse_chain, fuse_chain_with_models
-from companion.core.estimation.imm import Belief, IMMFilter, default_hypotheses, predict_mixture
+from companion.core.estimation.imm import Belief, IMMFilter, default_hypotheses, goal_probabilities, predict_mixture
 from companion.core.estimation.particle_filter import (
     GaussianResetFilter, eap, log_likelihood, normalise, sample_gaussian,
 )
@@ -69,7 +70,7 @@ def manoeuvre_step(sc: ScenarioIn, landed_step: int | None) -> int | None:
     return 0 if not b.goal_known else None
 
 
-def run(sc: ScenarioIn, estimator: str) -> Run:
+def run(sc: ScenarioIn, estimator: str, goal_method: str = "branches") -> Run:
     N, T, dt, K, R = len(sc.agents), sc.planner.horizon, sc.dt_s, sc.duration_steps, sc.radar.range_m
     Sigma, Q = np.diag(sc.radar.Sigma_diag), np.diag(sc.target.Q_diag)
     tmodel, amodel = sc.target_model(), sc.agent_model()
@@ -88,7 +89,10 @@ def run(sc: ScenarioIn, estimator: str) -> Run:
 
     main_filt = GaussianResetFilter(tmodel, Q, Sigma, R, sc.estimation.particles)
     believed = known_goal if known_goal is not None else (candidates[0] if len(candidates) else None)
-    hyps = default_hypotheses(tmodel, Q, tv.u_max_n, with_p1=believed is not None)
+    branches = known_goal is None and len(candidates) > 1 and goal_method == "branches"
+    hyps = default_hypotheses(tmodel, Q, tv.u_max_n, with_p1=believed is not None,
+                              goal_candidates=len(candidates) if branches else 1)
+    n_p1 = len(candidates) if branches else int(believed is not None)
     imm = IMMFilter(hyps, Sigma, R, sc.estimation.particles)
     goal_p = np.full(len(candidates), 1.0 / max(1, len(candidates)))
     cv_model = PointMassModel(dt, 0.0, tmodel.mass)
@@ -151,7 +155,10 @@ def run(sc: ScenarioIn, estimator: str) -> Run:
             fm, fP, fp = fuse_chain_with_models(local4)
             belief = Belief(fm, fP, fp)
             out.model_probabilities.append(fp.tolist())
-            if known_goal is None and len(candidates):
+            if branches:
+                goal_p = goal_probabilities(imm.names, fp)
+                out.goal_probabilities.append(goal_p.tolist())
+            elif known_goal is None and len(candidates):
                 if t > 0:
                     u_k = np.array([_first_control_p1(sc, prev_mean, g, sc.planner.backend)[0][0] for g in candidates])
                     v_k = goal_est.p1_velocities(tmodel, prev_mean, u_k)
@@ -160,7 +167,10 @@ def run(sc: ScenarioIn, estimator: str) -> Run:
                 believed, _ = goal_est.believed_goal(candidates, goal_p)
                 out.goal_probabilities.append(goal_p.tolist())
             controls = np.zeros((len(hyps), T, 3))
-            if believed is not None:
+            if branches:
+                for k, g in enumerate(candidates):
+                    controls[k], _ = _first_control_p1(sc, fm, g, sc.planner.backend)
+            elif believed is not None:
                 controls[0], _ = _first_control_p1(sc, fm, believed, sc.planner.backend)
             mix = predict_mixture(hyps, fm, fP, fp, controls)
             pred_means = mix.means
@@ -255,6 +265,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--filter", default="main,imm")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     ap.add_argument("--json", default=None)
+    ap.add_argument("--goal", choices=("branches", "velocity"), default="branches",
+                    help="unknown goal: one p1 hypothesis per candidate, or the velocity likelihood (goal.py)")
     a = ap.parse_args(argv)
     raw = read_toml(a.scenario)
     results: dict[str, list[dict[str, float | int | None]]] = {}
@@ -262,7 +274,7 @@ def main(argv: list[str] | None = None) -> int:
         results[est] = []
         for seed in _seeds(a.seeds):
             sc = scenario_from_dict(apply_overrides(raw, [*a.set, f"seed={seed}"]), a.scenario)
-            results[est].append(summarise(run(sc, est), sc.radar.range_m))
+            results[est].append(summarise(run(sc, est, a.goal), sc.radar.range_m))
     for est, rows in results.items():
         def col(k: str) -> list[float]:
             return [float(r[k]) for r in rows if r[k] is not None]  # type: ignore[arg-type]

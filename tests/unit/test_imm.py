@@ -175,3 +175,39 @@ def test_model_probabilities_switch_within_a_few_steps_of_a_known_manoeuvre():
     switched = np.array([np.any(manoeuvring[i, k0:k0 + 3] > 0.5) for i in range(len(seeds))])
     assert switched.mean() >= 0.85
     assert np.mean(manoeuvring[:, k0 + 2]) > np.mean(manoeuvring[:, k0 - 1]) + 0.3
+
+
+def test_one_p1_branch_per_goal_candidate_and_their_probabilities():
+    hyps = imm.default_hypotheses(MODEL, Q, U_MAX, goal_candidates=3)
+    names = [h.name for h in hyps]
+    assert names == ["p1:0", "p1:1", "p1:2", "cv", "manoeuvre", "land"]
+    f = imm.IMMFilter(hyps, SIGMA, R, 50)
+    p0 = f.initial_probabilities(0.6)
+    assert np.allclose(p0, [0.2, 0.2, 0.2, 0.4 / 3, 0.4 / 3, 0.4 / 3])
+    p = np.array([0.1, 0.5, 0.2, 0.1, 0.05, 0.05])
+    assert np.allclose(imm.goal_probabilities(names, p), [0.125, 0.625, 0.25])
+    r = imm.IMMResult(np.zeros(6), np.eye(6), np.zeros((1, 6)), False, 1.0, True, 0, tuple(names), p)
+    by_kind = r.probabilities_by_name()
+    assert by_kind == pytest.approx({"p1": 0.8, "cv": 0.1, "manoeuvre": 0.05, "land": 0.05})
+    schema.Estimate(sender="1", time_pertaining=0.0, time_sent=0.0, step=0, mean_enu=[0.0] * 6,
+                    covariance_enu=np.eye(6).tolist(), detected=True, model_probabilities=by_kind)
+
+
+def test_goal_branches_find_the_goal_the_target_flies_to():
+    # the target thrusts toward candidate 1 (east); the branches for the other two push north-east / north
+    dirs = np.array([[1.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]]) / np.array([[np.sqrt(2)], [1.0], [1.0]])
+    hits = 0
+    for seed in range(10):
+        rng = np.random.default_rng(seed)
+        f = imm.IMMFilter(imm.default_hypotheses(MODEL, Q, U_MAX, goal_candidates=3), SIGMA, R, 400)
+        x = np.array([0.0, 0.0, 30.0, 5.0, 5.0, 0.0])
+        belief = imm.Belief(x, P0, f.initial_probabilities())
+        controls = np.zeros((6, 3))
+        controls[0:3] = U_MAX * dirs
+        for _ in range(6):
+            x = MODEL.step(x, controls[1]) + sample_gaussian(np.zeros(6), Q, 1, rng)[0]
+            agent = x[0:3] + np.array([0.0, 8.0, 0.0])
+            r = f.step(belief, controls, radar.simulate(x[0:3], agent, R, SIGMA, rng), agent, rng)
+            belief = r.belief()
+        hits += int(np.argmax(imm.goal_probabilities(f.names, r.model_probabilities)) == 1)
+    assert hits >= 9

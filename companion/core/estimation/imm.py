@@ -7,8 +7,9 @@ over hypotheses m (default `default_hypotheses`):
 
 * ``p1``        – P1 toward the believed goal: Φ, Γu_m with u_m from P1, Q (the paper's model);
 * ``cv``        – near-constant velocity: no drag (η = 0), u = 0, 4Q;
-* ``manoeuvre`` – unknown input: Φ, u = 0, Q plus the velocity change the target's u_max
-  can make in a step ((u_max Δt / m)² per axis) – turning, jinking, evading;
+* ``manoeuvre`` – unknown input: no drag (a manoeuvring drone keeps its speed), u = 0, Q plus
+  the velocity change the target's u_max can make in a step ((u_max Δt / m)² per axis) –
+  turning, jinking, evading;
 * ``land``      – the fail-safe of a jammed drone: the force (within ±u_max) that drives the
   velocity to (0, 0, −v_descent) as fast as the bound allows, per particle, and 2Q plus the
   manoeuvre's vertical terms (a descent may be faster than v_descent).
@@ -71,11 +72,16 @@ class MotionHypothesis:
     feedback u(x) = clip(m/Δt · (v_sp − (1−η) v), ±u_max) (`feedback_control`), per particle.
     """
 
-    name: str
+    name: str  # "p1", "cv", "manoeuvre", "land"; "p1:k" for P1 toward goal candidate k
     model: PointMassModel
     Q: Array
     velocity_setpoint: Array | None = None
     u_max: float = 0.0
+
+    @property
+    def kind(self) -> str:
+        """The name without a candidate index: the key of `companion.schema.Estimate.model_probabilities`."""
+        return self.name.split(":")[0]
 
     def control(self, states: Array, given: Array) -> Array:
         """The input for `states` (N, 6) or (6,): the given one, or the feedback toward the set-point."""
@@ -91,19 +97,29 @@ def feedback_control(model: PointMassModel, states: Array, velocity_setpoint: Ar
     return np.clip(u, -u_max, u_max)
 
 
-def default_hypotheses(model: PointMassModel, Q: Array, u_max: float, with_p1: bool = True) -> tuple[MotionHypothesis, ...]:
-    """p1 (the paper's model), cv (η = 0, 4Q), manoeuvre (Q + the u_max step), land; `with_p1=False`: no goal believed."""
+def default_hypotheses(
+    model: PointMassModel, Q: Array, u_max: float, with_p1: bool = True, goal_candidates: int = 1,
+) -> tuple[MotionHypothesis, ...]:
+    """p1 (the paper's model), cv (η = 0, 4Q), manoeuvre (η = 0, Q + the u_max step), land.
+
+    `with_p1=False`: no goal believed, no p1. `goal_candidates` = K > 1: one P1 hypothesis per candidate
+    goal, "p1:0".."p1:K-1" (the caller gives each its P1 control): the goal is then estimated by the
+    filter itself (`goal_probabilities`), each branch keeping the velocity history its goal implies.
+    """
     Q = np.asarray(Q, float)
     a = u_max / model.mass  # m/s² the target's force bound allows per axis
     qv, qp = (a * model.dt) ** 2, (0.5 * a * model.dt**2) ** 2
     hyps = [
         MotionHypothesis("cv", PointMassModel(model.dt, 0.0, model.mass), 4.0 * Q),
-        MotionHypothesis("manoeuvre", model, Q + np.diag([qp, qp, qp, qv, qv, qv])),
+        MotionHypothesis("manoeuvre", PointMassModel(model.dt, 0.0, model.mass), Q + np.diag([qp, qp, qp, qv, qv, qv])),
         MotionHypothesis("land", model, 2.0 * Q + np.diag([0.0, 0.0, qp, 0.0, 0.0, qv]),
                          np.array([0.0, 0.0, -LAND_DESCENT_M_S]), u_max),
     ]
     if with_p1:
-        hyps.insert(0, MotionHypothesis("p1", model, Q))
+        if goal_candidates > 1:
+            hyps[0:0] = [MotionHypothesis(f"p1:{k}", model, Q) for k in range(goal_candidates)]
+        else:
+            hyps.insert(0, MotionHypothesis("p1", model, Q))
     return tuple(hyps)
 
 
@@ -165,8 +181,12 @@ class IMMResult(FilterResult):
         return np.stack([x.mean(axis=0) for x in self.model_particles])
 
     def probabilities_by_name(self) -> dict[str, float]:
-        """{name: probability}: the `model_probabilities` field of `companion.schema.Estimate`."""
-        return {n: float(p) for n, p in zip(self.model_names, self.model_probabilities)}
+        """{kind: probability}, p1 branches summed: the `model_probabilities` field of `companion.schema.Estimate`."""
+        out: dict[str, float] = {}
+        for n, p in zip(self.model_names, self.model_probabilities):
+            k = n.split(":")[0]
+            out[k] = out.get(k, 0.0) + float(p)
+        return out
 
 
 @dataclass
@@ -202,13 +222,12 @@ class IMMFilter:
         return tuple(h.name for h in self.hypotheses)
 
     def initial_probabilities(self, p1_share: float = 0.8) -> Array:
-        """A prior over the hypotheses: `p1_share` on p1 when present, the rest spread evenly."""
+        """A prior over the hypotheses: `p1_share` on the p1 branches (split evenly) when present, the rest even."""
         M = len(self.hypotheses)
-        if "p1" not in self.names or M == 1:
+        is_p1 = np.array([h.kind == "p1" for h in self.hypotheses])
+        if not is_p1.any() or is_p1.all():
             return np.full(M, 1.0 / M)
-        p = np.full(M, (1.0 - p1_share) / (M - 1))
-        p[self.names.index("p1")] = p1_share
-        return p
+        return np.where(is_p1, p1_share / is_p1.sum(), (1.0 - p1_share) / (~is_p1).sum())
 
     def step(
         self, prior: Belief, controls: Array, measurement: Array | None, agent_pos: Array, rng: np.random.Generator,
@@ -303,6 +322,17 @@ def branch_controls(h: MotionHypothesis, mean: Array, given: Array) -> Array:
         out[k] = h.control(x, given[k])
         x = h.model.step(x, out[k])
     return out
+
+
+def goal_probabilities(names: Sequence[str], model_probabilities: Array) -> Array:
+    """(K,) probability of each goal candidate: the "p1:k" branches' probabilities, normalised."""
+    idx = [(int(n.split(":")[1]), i) for i, n in enumerate(names) if n.startswith("p1:")]
+    if not idx:
+        raise ValueError("goal_probabilities: no per-candidate p1 hypotheses")
+    p = np.zeros(max(k for k, _ in idx) + 1)
+    for k, i in idx:
+        p[k] = model_probabilities[i]
+    return p / p.sum()
 
 
 @dataclass(frozen=True)
