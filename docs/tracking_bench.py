@@ -8,6 +8,7 @@ streams, P3 by the scenario's backend), with the target's behaviour from the sce
 
 * ``main`` – the paper's bootstrap filter with the P1 model toward `target.goal_m`
   (a zero-input transition and the near-constant-velocity prediction when the goal is withheld);
+* ``reseed`` – ``main`` with the re-seeding of a far return (`particle_filter.Reseed`), one model;
 * ``imm``  – `companion.core.estimation.imm.IMMFilter` (p1 / cv / manoeuvre, re-seeding), model
   probabilities fused with the CI weights, the mixture prediction, and, when the goal is withheld, one
   p1 hypothesis per candidate goal (``--goal branches``) or the candidates' velocity likelihood
@@ -32,7 +33,7 @@ from companion.core.estimation import goal as goal_est
 from companion.core.estimation.fusion import fuse_chain, fuse_chain_with_models
 from companion.core.estimation.imm import Belief, IMMFilter, default_hypotheses, goal_probabilities, predict_mixture
 from companion.core.estimation.particle_filter import (
-    GaussianResetFilter, eap, log_likelihood, normalise, sample_gaussian,
+    GaussianResetFilter, Reseed, eap, log_likelihood, normalise, sample_gaussian,
 )
 from companion.core.estimation.prediction import predict_trajectory
 from companion.core.metrics import consecutive_jammed, detections_sphere
@@ -50,10 +51,12 @@ REACQUIRED_STEPS = 3
 @dataclass
 class Run:
     errors: list[float] = field(default_factory=list)
+    estimates: list[list[float]] = field(default_factory=list)
     detected_any: list[bool] = field(default_factory=list)
     detections: list[int] = field(default_factory=list)
     reseeds: int = 0
     degenerate: int = 0
+    discarded_returns: int = 0  # degenerate updates of an agent that had detected the target
     manoeuvre_step: int | None = None
     model_probabilities: list[list[float]] = field(default_factory=list)
     goal_probabilities: list[list[float]] = field(default_factory=list)
@@ -87,7 +90,8 @@ def run(sc: ScenarioIn, estimator: str, goal_method: str = "branches") -> Run:
     radar_rngs = [np.random.default_rng(c.spawn(2)[0]) for c in children]
     filter_rngs = [np.random.default_rng(c.spawn(2)[1]) for c in children]
 
-    main_filt = GaussianResetFilter(tmodel, Q, Sigma, R, sc.estimation.particles)
+    main_filt = GaussianResetFilter(tmodel, Q, Sigma, R, sc.estimation.particles,
+                                    Reseed() if estimator == "reseed" else None)
     believed = known_goal if known_goal is not None else (candidates[0] if len(candidates) else None)
     branches = known_goal is None and len(candidates) > 1 and goal_method == "branches"
     hyps = default_hypotheses(tmodel, Q, tv.u_max_n, with_p1=believed is not None,
@@ -118,7 +122,7 @@ def run(sc: ScenarioIn, estimator: str, goal_method: str = "branches") -> Run:
         agent_pos = S[:, 0:3]
         ys = [radar.simulate(x[0:3], agent_pos[j], R, Sigma, radar_rngs[j]) for j in range(N)]
 
-        if estimator == "main":
+        if estimator in ("main", "reseed"):
             local = []
             for j in range(N):
                 if t == 0:
@@ -128,6 +132,8 @@ def run(sc: ScenarioIn, estimator: str, goal_method: str = "branches") -> Run:
                 else:
                     r = main_filt.step(belief.mean, belief.cov, u_pred_first, ys[j], agent_pos[j], filter_rngs[j])
                     out.degenerate += int(r.degenerate)
+                    out.discarded_returns += int(r.degenerate and ys[j] is not None)
+                    out.reseeds += int(r.reseeded > 0)
                     m, P = r.mean, r.cov
                 local.append((j + 1, m, regularise_cov(P)[0]))
             fm, fP = fuse_chain(local)
@@ -149,6 +155,7 @@ def run(sc: ScenarioIn, estimator: str, goal_method: str = "branches") -> Run:
                     r = imm.step(prior_j, model_controls, ys[j], agent_pos[j], filter_rngs[j])
                 out.reseeds += int(r.reseeded > 0)
                 out.degenerate += int(r.degenerate)
+                out.discarded_returns += int(r.degenerate and ys[j] is not None)
                 local4.append((j + 1, r.mean, regularise_cov(r.cov)[0], r.model_probabilities))
                 sets.append(r.model_particles)
             agent_sets = sets
@@ -218,6 +225,7 @@ def run(sc: ScenarioIn, estimator: str, goal_method: str = "branches") -> Run:
             if landing_goal is None else u_target[0]
 
         out.errors.append(float(np.linalg.norm(belief.mean[0:3] - x[0:3])))
+        out.estimates.append(belief.mean.tolist())
         out.detected_any.append(bool(det.any()))
         out.detections.append(int(det.sum()))
     out.manoeuvre_step = manoeuvre_step(sc, landed_step)
@@ -247,6 +255,7 @@ def summarise(r: Run, R: float) -> dict[str, float | int | None]:
         "share_steps_detected": float(np.mean(r.detected_any)),
         "detections_per_step": float(np.mean(r.detections)),
         "reacquire_steps": reacq, "lost": int(lost), "reseed_updates": r.reseeds, "degenerate_updates": r.degenerate,
+        "discarded_returns": r.discarded_returns,
         "manoeuvre_step": r.manoeuvre_step,
     }
 
@@ -284,7 +293,8 @@ def main(argv: list[str] | None = None) -> int:
               f"detections/step {np.mean(col('detections_per_step')):.2f}; "
               f"re-acquire {np.mean(re_) if re_ else float('nan'):.1f} steps ({len(rows) - len(re_)} never); "
               f"lost {int(sum(col('lost')))}/{len(rows)}; reseed updates {int(sum(col('reseed_updates')))}; "
-              f"degenerate {int(sum(col('degenerate_updates')))}")
+              f"degenerate {int(sum(col('degenerate_updates')))}, of them with a detection "
+              f"{int(sum(col('discarded_returns')))}")
     if a.json:
         with open(a.json, "w") as fh:
             json.dump(results, fh, indent=1)

@@ -75,12 +75,16 @@ def test_a_consistent_return_never_reseeds_and_matches_the_bootstrap_filter():
     assert max(diffs) < 1e-9  # same draws, same weights: the robust filter is the paper's when the model holds
 
 
-def test_reseed_does_not_act_on_negative_information():
-    rng = np.random.default_rng(0)
-    prior = np.array([0.0, 0.0, 30.0, 0.0, 0.0, 0.0])
-    r = pf.GaussianResetFilter(MODEL, Q, SIGMA, R, 500, pf.Reseed()).step(prior, P, np.zeros(3), None,
-                                                                          np.array([0.0, 0.0, 30.0]), rng)
-    assert r.degenerate and r.reseeded == 0 and not r.detected
+def test_a_miss_with_mass_outside_the_sphere_is_the_plain_update():
+    agent = np.array([0.0, 0.0, 30.0])
+    prior = np.array([18.0, 0.0, 30.0, 0.0, 0.0, 0.0])  # on the sphere's edge: part of the mass survives
+    a = pf.GaussianResetFilter(MODEL, Q, SIGMA, R, 500).step(prior, P, np.zeros(3), None, agent,
+                                                             np.random.default_rng(0))
+    b = pf.GaussianResetFilter(MODEL, Q, SIGMA, R, 500, pf.Reseed()).step(prior, P, np.zeros(3), None, agent,
+                                                                          np.random.default_rng(0))
+    assert not b.degenerate and b.reseeded == 0 and not b.detected
+    assert np.allclose(a.mean, b.mean, atol=1e-9)
+    assert np.all(np.linalg.norm(b.particles[:, 0:3] - agent, axis=1) > R)
 
 
 def test_mixture_weight_of_the_born_set_follows_the_evidence():
@@ -105,3 +109,15 @@ def test_reseed_settings_are_checked():
     for bad in ({"gate": 0.0}, {"fraction": 0.0}, {"fraction": 1.5}, {"prior_mass": 1.0}, {"velocity_sd_m_s": -1}):
         with pytest.raises(ValueError):
             pf.Reseed(**bad)
+
+
+def test_a_miss_over_the_whole_prediction_reseeds_just_outside_the_sphere():
+    agent = np.array([0.0, 0.0, 30.0])
+    prior = np.array([0.0, 0.0, 30.0, 0.0, 0.0, 0.0])  # the prediction sits in the middle of the sphere
+    for seed in range(10):
+        rng = np.random.default_rng(seed)
+        r = pf.GaussianResetFilter(MODEL, Q, SIGMA, R, 500, pf.Reseed()).step(prior, P, np.zeros(3), None, agent, rng)
+        assert not r.degenerate and r.reseeded > 0
+        d = np.linalg.norm(r.particles[:, 0:3] - agent, axis=1)
+        assert np.all(d > R)  # negative information is respected
+        assert np.median(d) < 2.5 * R  # and the target is still believed near

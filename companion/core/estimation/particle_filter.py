@@ -12,9 +12,11 @@ no particle inside the agent's sphere) means the motion model has lost the targe
 that the return is false: with `Reseed` set, part of the set is drawn from the
 measurement itself (radar model inverted around the agent with its noise Σ, velocities
 from the prior), a measurement-born component whose mass is its evidence against the
-predicted one's (`mixture_update`). So a real return is never discarded. An update with
-no detection that zeroes every weight (negative information everywhere) still falls
-back to the predicted particles with uniform weights and says so.
+predicted one's (`mixture_update`). So a real return is never discarded. Likewise a
+non-detection that zeroes every weight (the whole prediction inside the sphere of an
+agent that saw nothing) re-seeds from the prediction widened by R and keeps the part
+outside the sphere. Without `Reseed` such an update falls back to the predicted particles
+with uniform weights and says so (`degenerate`).
 """
 from __future__ import annotations
 
@@ -197,6 +199,23 @@ def mixture_update(
         logw.append(np.full(born, beta_log - np.log(born)))
     particles = np.vstack(parts)
     weights, degenerate = normalise(np.concatenate(logw))
+    if degenerate and reseed is not None and measurement is None:
+        # negative information everywhere: every particle sits inside the sphere of an agent that saw
+        # nothing. The target is near but not there: widen the predictive by R in position (and
+        # velocity_sd in velocity) and keep the part outside the sphere.
+        prior_w = np.concatenate([np.full(x.shape[0], c[m] / x.shape[0]) for m, x in enumerate(predicted)])
+        prior_w = prior_w / prior_w.sum()
+        m0, P0 = eap(pool, prior_w)
+        widen = np.diag([radius**2] * 3 + [reseed.velocity_sd_m_s**2] * 3)
+        n_new = max(1, int(np.ceil(reseed.fraction * pool.shape[0] / len(predicted))))
+        new = sample_gaussian(m0, P0 + widen, n_new, rng)
+        outside = ~radar.detected(new[:, 0:3], agent_pos, radius)
+        if outside.any():
+            new = new[outside]
+            born = new.shape[0]
+            particles = np.vstack([pool, new])
+            weights = np.concatenate([np.zeros(pool.shape[0]), np.full(born, 1.0 / born)])
+            degenerate = False
     if degenerate:  # every weight zero and nothing born: keep the predictive mixture
         weights = np.concatenate([np.full(x.shape[0], c[m] / x.shape[0]) for m, x in enumerate(predicted)])
         weights = weights / weights.sum()
