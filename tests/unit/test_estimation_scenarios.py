@@ -1,0 +1,72 @@
+"""The robust_* scenarios and the simulated target's behaviours they use (issue 21, part 4)."""
+from pathlib import Path
+
+import numpy as np
+import pytest
+from pydantic import ValidationError
+
+from sim_bridge import target_behaviour as tb
+from sim_bridge.experiment.scenario import load_scenario
+
+ROOT = Path(__file__).resolve().parents[2]
+GOAL = np.array([250.0, 250.0, 30.0])
+
+
+@pytest.mark.parametrize("name, kind", [("robust_failsafe_landing", "p1"), ("robust_goal_switch", "goal_switch"),
+                                        ("robust_evasive", "evasive"), ("robust_unknown_goal", "p1"),
+                                        ("robust_loiter", "loiter")])
+def test_robust_scenarios_load_with_their_behaviour(name, kind):
+    sc = load_scenario(ROOT / "config" / "scenarios" / f"{name}.toml")
+    assert sc.target_behaviour.kind == kind
+    if name == "robust_failsafe_landing":
+        assert sc.target.failsafe_jammed_steps == 5
+    if name == "robust_unknown_goal":
+        assert not sc.target_behaviour.goal_known
+        assert sc.target.goal_m in sc.target_behaviour.goal_candidates_m
+
+
+def test_the_paper_target_is_untouched_and_draws_nothing():
+    b = tb.TargetBehaviourIn()
+    rng = np.random.default_rng(0)
+    state = np.random.default_rng(1).random(6)
+    assert np.array_equal(tb.goal_at(b, 7, state, GOAL), GOAL)
+    u = np.array([1.0, -2.0, 3.0])
+    assert np.array_equal(tb.perturb_control(b, 7, u, 10.0, rng), u)
+    assert rng.random() == np.random.default_rng(0).random()  # the stream was not consumed
+
+
+def test_goal_switch_changes_the_goal_at_its_step():
+    b = tb.TargetBehaviourIn(kind="goal_switch", switch_step=6, switch_goal_m=[270.0, 80.0, 30.0])
+    x = np.zeros(6)
+    assert np.array_equal(tb.goal_at(b, 5, x, GOAL), GOAL)
+    assert np.array_equal(tb.goal_at(b, 6, x, GOAL), [270.0, 80.0, 30.0])
+
+
+def test_loiter_aims_at_the_circle_ahead_counter_clockwise():
+    b = tb.TargetBehaviourIn(kind="loiter", start_step=2, loiter_centre_m=[150.0, 150.0, 30.0], loiter_radius_m=30.0)
+    x = np.array([180.0, 150.0, 30.0, 0.0, 0.0, 0.0])  # on the circle, east of the centre
+    g = tb.goal_at(b, 2, x, GOAL)
+    assert np.linalg.norm(g[0:2] - [150.0, 150.0]) == pytest.approx(30.0)
+    assert np.arctan2(g[1] - 150.0, g[0] - 150.0) == pytest.approx(b.loiter_lead_rad)
+    assert np.array_equal(tb.goal_at(b, 1, x, GOAL), GOAL)
+
+
+def test_evasive_jinks_stay_within_u_max_and_spread_over_the_box():
+    b = tb.TargetBehaviourIn(kind="evasive", start_step=3)
+    rng = np.random.default_rng(4)
+    u = np.array([6.0, 6.0, 0.0])
+    out = np.array([tb.perturb_control(b, 5, u, 10.0, rng) for _ in range(4000)])
+    assert np.all(np.abs(out) <= 10.0)
+    assert out[:, 2].std() == pytest.approx(20.0 / np.sqrt(12), rel=0.05)  # uniform on [-10, 10], unclipped axis
+    assert np.array_equal(tb.perturb_control(b, 2, u, 10.0, rng), u)  # before its start step
+
+
+def test_behaviour_tables_are_checked():
+    with pytest.raises(ValidationError, match="switch_goal_m"):
+        tb.TargetBehaviourIn(kind="goal_switch")
+    with pytest.raises(ValidationError, match="loiter_centre_m"):
+        tb.TargetBehaviourIn(kind="loiter")
+    with pytest.raises(ValidationError):
+        tb.TargetBehaviourIn(kind="teleport")
+    with pytest.raises(ValidationError):
+        tb.TargetBehaviourIn(jink=True)
