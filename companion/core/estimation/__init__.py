@@ -1,1 +1,1 @@
-"""Estimation: particle filter (eq. particle_filter, EAP), covariance intersection (eq. fusion1-2), prediction (eq. state_prediction)."""
+"""Estimation: particle filter (eq. particle_filter, EAP) with re-seeding, motion hypotheses (imm), covariance intersection (eq. fusion1-2), prediction (eq. state_prediction), goal candidates (goal)."""
