@@ -40,7 +40,8 @@ from companion.strict import (
 __all__ = ["ConfigError", "Strict", "MissionIn", "AgentConfigIn", "load_mission", "load_agent_config"]
 
 #: top-level scenario keys that only a simulation reads (`sim_bridge.scenario.ScenarioIn`)
-SCENARIO_ONLY_KEYS = ("schema_version", "description", "seed", "duration_steps", "agents", "bridge", "sitl")
+SCENARIO_ONLY_KEYS = ("schema_version", "description", "seed", "duration_steps", "agents", "bridge", "sitl",
+                      "target_behaviour")
 
 Backend = Literal["bnb", "scip", "gurobi"]
 log = logging.getLogger(__name__)

@@ -25,6 +25,7 @@ from pydantic import Field, model_validator
 from companion import defaults as D
 from companion.mission import Backend, MissionIn
 from companion.strict import ConfigError, NonNeg, Port, Positive, Strict, Vec3, load_toml, validate
+from sim_bridge.target_behaviour import TargetBehaviourIn
 
 if TYPE_CHECKING:
     from sim_bridge.world import TargetSpec
@@ -142,6 +143,7 @@ class ScenarioIn(MissionIn):
     agents: Annotated[list[AgentIn], Field(min_length=1, max_length=255)]  # the team, ids 1..N
     bridge: BridgeIn = BridgeIn()
     sitl: SitlIn = SitlIn()
+    target_behaviour: TargetBehaviourIn = TargetBehaviourIn()  # what the simulated target does besides P1
 
     @model_validator(mode="after")
     def _simulation(self) -> "ScenarioIn":
