@@ -4,7 +4,7 @@
     python docs/gen_config_reference.py --check    # exit 1 if the committed page differs
 
 Every key of every file a user writes, with its type, bounds, default and the comment next to it
-in the model's source (`#: ...` above the field or `# ...` after it).
+in the model's source (a comment block above the field, or the comment after it).
 """
 from __future__ import annotations
 
@@ -27,7 +27,7 @@ if str(ROOT) not in sys.path:
 
 
 def _comments(cls: type[BaseModel]) -> dict[str, str]:
-    """field name -> its source comment (a `#:` block above it, else the comment at the end of its line)."""
+    """field name -> its source comment (the comment block right above it, else the one at the end of its line)."""
     try:
         src = inspect.getsource(cls)
     except (OSError, TypeError):
@@ -37,8 +37,8 @@ def _comments(cls: type[BaseModel]) -> dict[str, str]:
     lines = src.splitlines()
     for line in lines[1:]:
         s = line.strip()
-        if s.startswith("#:"):
-            above.append(s[2:].strip())
+        if s.startswith("#"):  # a comment block right above a field documents it
+            above.append(s.lstrip("#:").strip())
             continue
         name = s.split(":", 1)[0].strip() if ":" in s and not s.startswith(("#", "def ", "@", '"')) else ""
         if name.isidentifier() and name in cls.model_fields:
