@@ -1,11 +1,14 @@
 """`trackjam gcs [serve|status|cmd|emergency] --config config/gcs.toml`.
 
 - ``trackjam gcs --config F`` (or ``gcs serve``): the web console.
-- ``trackjam gcs status --config F [--listen 3]``: one snapshot of the team as a terminal table.
+- ``trackjam gcs status --config F [--listen 3]``: one snapshot of the team as a terminal table,
+  from the running console when one answers (the same model as the page), else from listening
+  itself; exit 1 when nothing was heard from any companion or vehicle.
 - ``trackjam gcs cmd land --agent all|ID --config F``: one team command; exit 1 when an agent
   refuses or does not answer.
 - ``trackjam gcs emergency land|return --agent all|ID --config F``: straight to the autopilots over
-  MAVLink; exit 1 unless every vehicle acknowledged.
+  MAVLink, through the running console (which owns the GCS link) or on its own when none runs;
+  only to vehicles verified as the mission's; exit 1 unless every vehicle acknowledged.
 """
 from __future__ import annotations
 
@@ -97,33 +100,74 @@ async def _serve(cfg: Any) -> int:
     return 0
 
 
-async def _listen(cfg: Any, seconds: float) -> tuple[Any, Any]:
+async def _listen_start(cfg: Any) -> tuple[Any, Any]:
     from gcs.feed import ZenohFeed, new_model
 
     model = new_model(cfg)
     feed = ZenohFeed(cfg, model)
     feed.open(asyncio.get_running_loop())
+    return model, feed
+
+
+async def _listen(cfg: Any, seconds: float) -> tuple[Any, Any]:
+    model, feed = await _listen_start(cfg)
     await asyncio.sleep(seconds)  # the listening window: collect what the team publishes meanwhile
     return model, feed
 
 
-async def _status(cfg: Any, seconds: float, as_json: bool) -> int:
-    import json
+def heard_anything(snap: dict[str, Any]) -> bool:
+    """Some companion status or some vehicle heartbeat reached the console."""
+    return any(a["status_age_s"] is not None or (a.get("vehicle") or {}).get("heartbeat_age_s") is not None
+               for a in snap["agents"])
+
+
+async def _own_snapshot(cfg: Any, seconds: float) -> dict[str, Any]:
+    """No console runs: listen on Zenoh and, if the GCS port is free, on MAVLink, then judge with the same model."""
     import time
 
-    from gcs.table import render
+    from gcs.emergency import EmergencyLinks
 
-    model, feed = await _listen(cfg, seconds)
+    model, feed = await _listen_start(cfg)
+    links = EmergencyLinks(list(cfg.cfg.emergency), cfg.signing_key)
+    note = None
     try:
-        snap = model.snapshot(time.monotonic())
-        snap["links"] = cfg.links()
-        if as_json:
-            print(json.dumps(snap, indent=1))
-        else:
-            print(render(snap))
+        try:
+            await links.open()
+        except OSError as exc:
+            note = f"MAVLink not read: {exc.strerror or exc} (another program owns the GCS port)"
+            links.close()
+            links = None
+        await asyncio.sleep(seconds)  # the listening window: collect what the team publishes meanwhile
+        snap = model.snapshot(time.monotonic(), 0, links.by_agent() if links is not None else None)
     finally:
         feed.close()
-    return 0
+        if links is not None:
+            links.close()
+    snap["links"] = cfg.links()
+    snap["source"] = "listened " + f"{seconds:.0f} s" + (f"; {note}" if note else "")
+    return snap
+
+
+async def _status(cfg: Any, seconds: float, as_json: bool) -> int:
+    import json
+
+    from companion.cli.errors import UsageError
+    from gcs import client
+    from gcs.table import render
+
+    try:
+        snap = await asyncio.get_running_loop().run_in_executor(None, client.call, cfg, "/api/snapshot")
+    except client.ConsoleRefused as exc:
+        raise UsageError(str(exc)) from None
+    if snap is not None and snap.get("mission") != cfg.cfg.mission:
+        raise UsageError(f"the console at {client.base_url(cfg)} shows mission {snap.get('mission')!r}, "
+                         f"not {cfg.cfg.mission!r}")
+    if snap is not None:
+        snap["source"] = f"console at {client.base_url(cfg)}"
+    else:
+        snap = await _own_snapshot(cfg, seconds)
+    print(json.dumps(snap, indent=1) if as_json else render(snap))
+    return 0 if heard_anything(snap) else 1
 
 
 async def _cmd(cfg: Any, args: argparse.Namespace) -> int:
@@ -152,22 +196,57 @@ async def _cmd(cfg: Any, args: argparse.Namespace) -> int:
 
 async def _emergency(cfg: Any, args: argparse.Namespace) -> int:
     from companion.cli.errors import UsageError
-    from gcs.emergency import EmergencyError, EmergencyLinks
+    from gcs import client
 
     target = _agent(args.agent)
-    links = EmergencyLinks(list(cfg.cfg.emergency), cfg.signing_key)
-    if not links.vehicles:
+    if not cfg.cfg.emergency:
         raise UsageError("no [[emergency]] vehicle links in the config")
-    await links.open()
+    if target != "all" and target not in {v.agent_id for v in cfg.cfg.emergency}:
+        raise UsageError(f"agent {target} has no emergency link configured")
+    body = {"action": args.action, "target": target, "timeout_s": args.timeout, "mission": cfg.cfg.mission}
+    try:
+        answer = await asyncio.get_running_loop().run_in_executor(
+            None, lambda: client.call(cfg, "/api/emergency", body, timeout_s=args.timeout * 2 + 10))
+    except client.ConsoleRefused as exc:
+        raise UsageError(str(exc)) from None
+    if answer is not None:
+        print(f"through the console at {client.base_url(cfg)} (it owns the GCS MAVLink link)")
+        results = answer["results"]
+    else:
+        results = [r.to_json() for r in await _emergency_alone(cfg, args, target)]
+    for r in results:
+        print(r["text"])
+    return 0 if results and all(r["accepted"] for r in results) else 1
+
+
+async def _emergency_alone(cfg: Any, args: argparse.Namespace, target: Any) -> list[Any]:
+    """No console runs: own the GCS link for this one command, verify with the mission's geometry, command."""
+    import time
+
+    from companion.cli.errors import UsageError
+    from gcs.emergency import EmergencyError, EmergencyLinks
+    from gcs.feed import new_model
+
+    model = new_model(cfg)
+    links = EmergencyLinks(list(cfg.cfg.emergency), cfg.signing_key)
+    try:
+        await links.open()
+    except OSError as exc:
+        raise UsageError(f"cannot open the GCS MAVLink link ({exc.strerror or exc}) and no console answers at "
+                         f"{cfg.cfg.http.bind}: is another ground station using the port?") from None
     try:
         ids = sorted(links.vehicles) if target == "all" else [target]
+        deadline = time.monotonic() + min(args.timeout, 3.0)
+        while time.monotonic() < deadline and not all(  # heartbeat and position before judging a vehicle
+                (v := links.seen(i)) is not None and v.heartbeat_at is not None and v.position_at is not None
+                for i in ids):
+            await asyncio.sleep(0.1)  # polling what the datagram callback fills in
+        verify = lambda aid, v: model.verify_vehicle(aid, v, time.monotonic())  # noqa: E731
+        position = lambda v: v.enu(model.geometry.origin)  # noqa: E731
         try:
-            results = list(await asyncio.gather(*(links.command(i, args.action, timeout_s=args.timeout) for i in ids)))
+            return list(await asyncio.gather(*(links.command(i, args.action, verify, position, timeout_s=args.timeout)
+                                               for i in ids)))
         except EmergencyError as exc:
             raise UsageError(str(exc)) from exc
     finally:
         links.close()
-    for r in results:
-        print(f"agent {r.agent_id}: {args.action} {r.result}")
-    return 0 if all(r.accepted for r in results) else 1
-

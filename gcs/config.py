@@ -80,6 +80,15 @@ class GcsConfigIn(Strict):
     zenoh: ZenohIn
     http: HttpIn = HttpIn()
     token: Annotated[str, Field(min_length=16, max_length=200)] | None = None
+    #: where the console writes the token it makes at start when `token` is not set (default: next to this
+    #: file, `<name>.token`, owner-only); `gcs status|cmd|emergency` read it to go through the running console
+    token_file: str | None = None
+    #: serve without a token (loopback only): any local process may command the team
+    no_token: bool = False
+    #: host names (host:port) the page may be reached by besides the bind address (DNS-rebinding check)
+    allowed_hosts: list[Annotated[str, Field(pattern=r"^[A-Za-z0-9.\-\[\]:]+:[0-9]{1,5}$")]] = []
+    #: the feed is a recording (`trackjam replay`): the page is badged REPLAY and offers no commands
+    replay: bool = False
     #: the mission (or scenario) file: area/geofence, obstacles, goal, R, Δt for the map; optional
     mission_file: str | None = None
     emergency: list[VehicleLinkIn] = []
@@ -94,8 +103,8 @@ class GcsConfigIn(Strict):
 
     @model_validator(mode="after")
     def _checks(self) -> "GcsConfigIn":
-        if not self.http.loopback and self.token is None:
-            raise ValueError(f"http.bind {self.http.bind} is beyond loopback: a token is required")
+        if not self.http.loopback and self.no_token:
+            raise ValueError(f"no_token: http.bind {self.http.bind} is beyond loopback: a token is required")
         if self.lost_after_s <= self.stale_after_s:
             raise ValueError("lost_after_s must exceed stale_after_s")
         ids = [v.agent_id for v in self.emergency]
@@ -109,6 +118,11 @@ class GcsConfig:
 
     def __init__(self, cfg: GcsConfigIn, mission: MissionIn | None, signing_key: bytes | None, path: Path) -> None:
         self.cfg, self.mission, self.signing_key, self.path = cfg, mission, signing_key, path
+
+    @property
+    def token_path(self) -> Path:
+        return _resolve(self.path, self.cfg.token_file) if self.cfg.token_file else \
+            self.path.parent / f"{self.path.stem}.token"
 
     @property
     def team(self) -> list[int]:
@@ -130,18 +144,13 @@ def _resolve(base: Path, p: str) -> Path:
 
 
 def read_signing_key(path: Path) -> bytes:
-    """A 32-byte MAVLink signing key: a file of 64 hex digits, or of 32 raw bytes (as the companion reads it)."""
+    """A 32-byte MAVLink signing key: 64 hex digits or 32 raw bytes (`companion.signing`, as the companion reads it)."""
+    from companion.signing import SigningKeyError, load_signing_key
+
     try:
-        raw = path.read_bytes().strip()
-    except OSError as exc:
-        raise ConfigError(f"signing_key_file {path}: cannot read: {exc.strerror}") from None
-    try:
-        key = bytes.fromhex(raw.decode()) if len(raw) == 64 else raw
-    except (UnicodeDecodeError, ValueError):
-        raise ConfigError(f"signing_key_file {path}: 64 hex digits expected") from None
-    if len(key) != 32:
-        raise ConfigError(f"signing_key_file {path}: key must be 32 bytes, got {len(key)}")
-    return key
+        return load_signing_key(path)
+    except SigningKeyError as exc:
+        raise ConfigError(f"signing_key_file: {exc}") from None
 
 
 def parse(data: dict[str, object], path: Path) -> GcsConfig:

@@ -27,6 +27,9 @@ def new_model(config: GcsConfig) -> TeamModel:
         model.geometry = geometry_from_mission(config.mission)
     for aid in config.team:
         model.agent(aid)
+    model.signing = config.signing_key is not None
+    model.links = {v.agent_id for v in c.emergency}
+    model.replay = c.replay
     return model
 
 

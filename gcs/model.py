@@ -8,7 +8,10 @@ JSON-ready snapshot for the web page and the terminal table.
 
 An agent's card is ``ok`` while its status keeps coming, ``stale`` after
 `stale_after_s` without one, and ``lost`` after `lost_after_s` or at once when
-its liveliness token ``alive/<id>`` goes.
+its liveliness token ``alive/<id>`` goes. Beside it, each vehicle's own MAVLink
+(`gcs.vehicles.VehicleSeen`, passed in per agent) is judged on its heartbeat age
+and the card (`gcs.cards.judge`) flags where the two sources disagree. The
+snapshot's ``mission`` says whether the run is live, over or a replay.
 """
 from __future__ import annotations
 
@@ -22,7 +25,10 @@ import numpy as np
 from companion import schema
 from companion.core.estimation.prediction import predict_trajectory
 from companion.core.models import PointMassModel
+from companion.frames import GeodeticOrigin
 from companion.pipeline import fuse
+from gcs import cards
+from gcs.vehicles import VehicleSeen, Verdict, verify
 
 #: χ²(2) quantile for a 95 % confidence ellipse
 CHI2_2_95 = 5.991464547107979
@@ -44,6 +50,8 @@ class Geometry:
     horizon: int = 5
     mass_kg: float = 3.25
     Q_diag: tuple[float, ...] = (1.0, 1.0, 1.0, 0.5, 0.5, 0.5)
+    origin: GeodeticOrigin | None = None  # the mission frame's geodetic origin: places MAVLink positions
+    known: bool = False  # from a mission file (else the defaults, and the emergency path cannot check geometry)
 
     def to_json(self) -> dict[str, Any]:
         return {"area_min": list(self.area_min), "area_max": list(self.area_max),
@@ -57,7 +65,7 @@ def geometry_from_mission(m: Any) -> Geometry:
     t = m.target
     return Geometry(tuple(m.area.min), tuple(m.area.max), tuple((tuple(o.min), tuple(o.max)) for o in m.obstacles),
                     None if t.goal_m is None else tuple(t.goal_m), tuple(t.goal_size_m), m.radar.range_m, m.dt_s,
-                    m.planner.horizon, t.vehicle.mass_kg, tuple(t.Q_diag))
+                    m.planner.horizon, t.vehicle.mass_kg, tuple(t.Q_diag), m.geodetic_origin(), True)
 
 
 def covariance_ellipse(P_xy: np.ndarray, chi2: float = CHI2_2_95) -> tuple[float, float, float]:
@@ -157,6 +165,14 @@ class TeamModel:
     metrics: dict[int, MetricRow] = field(default_factory=dict)
     events: deque[LogEntry] = field(default_factory=lambda: deque(maxlen=MAX_EVENTS))
     dropped: int = 0
+    vehicle_stale_s: float = 2.5  # autopilot heartbeats are 1 Hz
+    vehicle_lost_s: float = 5.0
+    signing: bool = False  # the MAVLink links are signed with the team key
+    replay: bool = False  # the feed is a recording: show it as such, offer no commands
+    links: set[int] = field(default_factory=set)  # agents with a MAVLink link configured
+    commanded: dict[int, tuple[str, float]] = field(default_factory=dict)  # agent -> last emergency action, when
+    goal_set: tuple[tuple[float, float, float], float] | None = None  # the operator's goal, when it was accepted
+    vehicle_states: dict[int, str] = field(default_factory=dict)
     _seq: int = 0
 
     # ------------------------------------------------------------------ input
@@ -249,8 +265,8 @@ class TeamModel:
             del d[k]
 
     # ------------------------------------------------------------------ judging
-    def tick(self, now: float) -> None:
-        """Re-judge every agent's card at `now`; a change of state is an event in the log."""
+    def tick(self, now: float, vehicles: dict[int, VehicleSeen | None] | None = None) -> None:
+        """Re-judge every agent's card at `now`; a change of state of either source is an event in the log."""
         for a in self.agents.values():
             new = a.judge(now, self.stale_after_s, self.lost_after_s)
             if new != a.state:
@@ -259,6 +275,57 @@ class TeamModel:
                     self.log(now, "console", "safety" if new != "ok" else "info", sev,
                              f"agent {a.agent_id} is {new}")
                 a.state = new
+        for aid, v in (vehicles or {}).items():
+            new = self._vehicle_json(v, now)["state"] if v is not None else "unknown"
+            old = self.vehicle_states.get(aid, "unknown")
+            if new != old:
+                if old != "unknown" or new != "ok":
+                    sev = {"ok": "info", "stale": "warning", "lost": "critical"}.get(new, "info")
+                    text = {"lost": "MAVLink link LOST", "stale": "MAVLink heartbeat late",
+                            "ok": "MAVLink link back"}.get(new, new)
+                    self.log(now, "console", "safety" if new != "ok" else "info", sev, f"vehicle {aid}: {text}")
+                self.vehicle_states[aid] = new
+
+    def _vehicle_json(self, v: VehicleSeen, now: float) -> dict[str, Any]:
+        return v.to_json(now, self.geometry.origin, self.vehicle_stale_s, self.vehicle_lost_s)
+
+    def verify_vehicle(self, agent_id: int, v: VehicleSeen | None, now: float) -> Verdict:
+        """Is `v` this mission's vehicle for `agent_id`? (`gcs.vehicles.verify` with this model's geometry and
+        the companion's last position while its status is fresh.)"""
+        a = self.agents.get(agent_id)
+        cpos = None
+        if a is not None and a.status is not None and a.status.position_enu is not None and \
+                a.judge(now, self.stale_after_s, self.lost_after_s) == "ok":
+            cpos = tuple(a.status.position_enu)
+        g = self.geometry
+        return verify(v, agent_id, now, signing=self.signing, origin=g.origin if g.known else None,
+                      area_min=g.area_min if g.known else None, area_max=g.area_max if g.known else None,
+                      companion_position=cpos, lost_s=self.vehicle_lost_s)
+
+    def on_emergency(self, agent_id: int, action: str, now: float) -> None:
+        """An emergency action was acknowledged: the card watches for the mode it should bring."""
+        self.commanded[agent_id] = (action, now)
+
+    def on_goal_set(self, goal_enu: tuple[float, float, float], now: float) -> None:
+        """The team accepted a new assumed destination for the target: the map draws it from now on."""
+        self.goal_set = (goal_enu, now)
+
+    def mission_state(self, now: float) -> dict[str, Any]:
+        """live / ended / silent / waiting / replay, and the banner text the page and the table show."""
+        heard = [a.status_at for a in self.agents.values() if a.status_at is not None]
+        last = max(heard) if heard else None
+        if self.clock is not None and self.clock.final:
+            st, text = "ended", f"MISSION OVER at step {self.clock.step} (t = {self.clock.sim_time_s:.0f} s)"
+        elif last is None:
+            st, text = "waiting", "nothing heard from the team yet"
+        elif now - last > self.lost_after_s:
+            st, text = "silent", f"NO COMPANION HEARD for {now - last:.0f} s"
+        else:
+            st, text = "live", ""
+        if self.replay:
+            text = ("REPLAY of a recording: no commands. " + text).strip()
+        return {"state": st, "replay": self.replay, "text": text,
+                "last_heard_age_s": None if last is None else now - last}
 
     def predicted_track(self) -> np.ndarray | None:
         """Positions (T, 3) of a constant-velocity prediction from the fused estimate (drag-free eq. PhiGamma, u = 0).
@@ -273,12 +340,17 @@ class TeamModel:
         means, _ = predict_trajectory(model, self.fused[1], self.fused[2], np.zeros((g.horizon, 3)), np.diag(g.Q_diag))
         return means[:, 0:3]
 
-    def snapshot(self, now: float, events_after: int = 0) -> dict[str, Any]:
+    def snapshot(self, now: float, events_after: int = 0,
+                 vehicles: dict[int, VehicleSeen | None] | None = None) -> dict[str, Any]:
         """JSON-ready view of the whole team at `now` (what the page and the terminal table show).
 
+        `vehicles`: what each agent's autopilot says on the console's MAVLink link (None: not heard).
         Only log entries with a sequence number above `events_after` are included (the page keeps its own log).
         """
-        self.tick(now)
+        vehicles = vehicles or {}
+        for aid in vehicles:
+            self.agent(aid)
+        self.tick(now, vehicles)
         jam_truth: set[int] | None = None
         intf: set[int] = set()
         te = self.truth_events
@@ -313,6 +385,17 @@ class TeamModel:
                 "jamming": (aid in jam_truth) if jam_truth is not None else bool(e and e.detected),
                 "interfering": aid in intf,
             })
+            card = agents[-1]
+            v = vehicles.get(aid)
+            vj = None if v is None else self._vehicle_json(v, now)
+            card["vehicle"] = vj
+            card["has_link"] = aid in self.links or aid in vehicles
+            verdict = self.verify_vehicle(aid, v, now) if card["has_link"] else None
+            card["verified"] = None if verdict is None else {"ok": verdict.ok, "reason": verdict.reason}
+            card["commanded"] = None if aid not in self.commanded else {
+                "action": self.commanded[aid][0], "age_s": now - self.commanded[aid][1]}
+            card["card"] = cards.judge(card, vj, card["has_link"], self.commanded.get(aid),
+                                       None if verdict is None else (verdict.ok, verdict.reason), now).to_json()
         est = None
         if self.fused is not None:
             step, m, P, ids = self.fused
@@ -332,10 +415,27 @@ class TeamModel:
                      "age_s": None if self.truth_at is None else now - self.truth_at}
         clock = None if self.clock is None else {"step": self.clock.step, "time_s": self.clock.sim_time_s,
                                                   "mode": self.clock.mode, "final": self.clock.final}
-        return {"mission": self.mission, "now": now, "geometry": self.geometry.to_json(), "clock": clock,
+        geometry = self.geometry.to_json()
+        geometry["goal_source"] = "mission file" if self.geometry.goal is not None else None
+        if self.goal_set is not None:
+            geometry["goal"], geometry["goal_source"] = list(self.goal_set[0]), "operator"
+        return {"mission": self.mission, "now": now, "geometry": geometry, "clock": clock,
+                "run": self.mission_state(now), "pairs": self._pairs(),
                 "agents": agents, "estimate": est, "truth": truth,
                 "metrics": [self.metrics[k].to_json() for k in sorted(self.metrics)],
                 "events": [e.to_json() for e in self.events if e.seq > events_after], "dropped": self.dropped}
+
+    def _pairs(self) -> dict[str, list[list[int]]]:
+        """The jamming graph: who jams the target, which ordered pairs interfere (truth when simulated)."""
+        te = self.truth_events
+        if te is not None and self.truth is not None and te.step >= self.truth.step - 1:
+            return {"jamming": [[i] for i in sorted(te.jamming)],
+                    "interference": sorted([list(p) for p in te.interference])}
+        pos = {i: np.asarray(v.status.position_enu, float) for i, v in self.agents.items()
+               if v.status is not None and v.status.position_enu is not None and v.state != "lost"}
+        return {"jamming": [[i] for i, v in sorted(self.agents.items()) if v.estimate is not None and v.estimate.detected
+                            and v.state == "ok"],
+                "interference": [list(p) for p in interference_pairs(pos, self.geometry.radius_m)]}
 
     def live_ids(self) -> set[int]:
         """Agents expected to answer a team command: liveliness token present, or not lost."""

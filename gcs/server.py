@@ -3,9 +3,14 @@
 Routes: ``/`` the page, ``/static/*`` its script and style, ``/ws`` the live
 snapshot stream (pushed at `push_rate_hz`), ``/api/snapshot``, ``/api/command``
 (team commands over Zenoh, re-sent until every live agent answered) and
-``/api/emergency`` (land/return straight over MAVLink). With a token configured,
-every route but the static files needs it (``Authorization: Bearer`` or
-``?token=``); POSTs must be JSON and same-origin.
+``/api/emergency`` (land/return straight over MAVLink, to verified vehicles only:
+the console owns the GCS MAVLink link, and `trackjam gcs emergency` comes here).
+Every request must be addressed to the console's own host name (DNS rebinding)
+and, if it has an Origin, come from the console's own origin (`gcs.websec`).
+A token is made at start unless the config gives one or says ``no_token``; it is
+printed with the page's address and written to the token file for the CLI.
+Every route but the page and its static files needs it (``Authorization: Bearer``
+or ``?token=``); POSTs must be JSON.
 """
 from __future__ import annotations
 
@@ -13,17 +18,20 @@ import asyncio
 import hmac
 import json
 import logging
+import os
+import secrets
 import time
 from importlib import resources
 from typing import Any
 
 from aiohttp import WSMsgType, web
 
-from gcs import commands
+from gcs import commands, websec
 from gcs.config import GcsConfig
 from gcs.emergency import EmergencyError, EmergencyLinks
 from gcs.feed import ZenohFeed, new_model
 from gcs.model import TeamModel
+from gcs.vehicles import VehicleSeen
 
 log = logging.getLogger(__name__)
 STATIC = resources.files("gcs") / "static"
@@ -34,34 +42,56 @@ PAGE_HEADERS = {"Content-Security-Policy": "default-src 'self'; connect-src 'sel
                 "X-Frame-Options": "DENY", "Cache-Control": "no-store"}
 
 
+def write_token(path: os.PathLike[str] | str, token: str) -> None:
+    """The token for the CLI, readable by the owner only."""
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    with os.fdopen(fd, "w") as f:
+        f.write(token + "\n")
+
+
 class Console:
     def __init__(self, config: GcsConfig) -> None:
         self.config = config
+        c = config.cfg
         self.model: TeamModel = new_model(config)
         self.feed = ZenohFeed(config, self.model)
-        self.emergency = EmergencyLinks(list(config.cfg.emergency), config.signing_key)
+        self.emergency = EmergencyLinks(list(c.emergency), config.signing_key)
         self.ids = commands.RequestIds()
         self.sockets: set[web.WebSocketResponse] = set()
+        self.token: str | None = c.token or (None if c.no_token else secrets.token_urlsafe(24))
+        self.hosts = websec.own_hosts(c.http.host, c.http.port, c.allowed_hosts)
+        self.refused = 0
 
     # ------------------------------------------------------------------ auth
     def authorized(self, request: web.Request) -> bool:
-        token = self.config.cfg.token
-        if token is None:
+        if self.token is None:
             return True
         given = request.query.get("token", "")
         auth = request.headers.get("Authorization", "")
         if auth.startswith("Bearer "):
             given = auth[7:]
-        return hmac.compare_digest(given.encode(), token.encode())
+        return hmac.compare_digest(given.encode(), self.token.encode())
+
+    @web.middleware
+    async def guard(self, request: web.Request, handler: Any) -> web.StreamResponse:
+        """Host, Origin and token rules (`gcs.websec.refusal`) before any route."""
+        h = request.headers
+        why = websec.refusal(request.method, request.path, h.get("Host"), h.get("Origin"), h.get("Sec-Fetch-Site"),
+                             self.hosts, self.authorized(request), self.token is not None)
+        if why is not None:
+            self.refused += 1
+            log.warning("refused %s %s from %s: %s", request.method, request.path, request.remote, why[1])
+            raise _refuse(*why)
+        return await handler(request)
 
     def _check_post(self, request: web.Request) -> None:
-        if not self.authorized(request):
-            raise web.HTTPUnauthorized(text="token required")
         if request.content_type != "application/json":
             raise web.HTTPUnsupportedMediaType(text="JSON body expected")
-        origin = request.headers.get("Origin")
-        if origin is not None and origin.split("://", 1)[-1] != request.host:
-            raise web.HTTPForbidden(text="cross-origin request refused")
+        if self.model.replay:
+            raise web.HTTPConflict(text="this console shows a replay: it sends no commands")
+
+    def vehicles(self) -> dict[int, VehicleSeen | None]:
+        return self.emergency.by_agent()
 
     # ------------------------------------------------------------------ routes
     async def index(self, request: web.Request) -> web.Response:
@@ -76,19 +106,16 @@ class Console:
                             headers=PAGE_HEADERS)
 
     def snapshot(self, events_after: int = 0) -> dict[str, Any]:
-        snap = self.model.snapshot(time.monotonic(), events_after)
-        snap["links"] = self.config.links()
-        snap["emergency"] = self.emergency.state()
+        snap = self.model.snapshot(time.monotonic(), events_after, self.vehicles())
+        snap["links"] = self.config.links() | {"token": self.token is not None}
+        snap["foreign_vehicles"] = self.emergency.foreign()
+        snap["web_refused"] = self.refused
         return snap
 
     async def api_snapshot(self, request: web.Request) -> web.Response:
-        if not self.authorized(request):
-            raise web.HTTPUnauthorized(text="token required")
         return web.json_response(self.snapshot())
 
     async def ws(self, request: web.Request) -> web.WebSocketResponse:
-        if not self.authorized(request):
-            raise web.HTTPUnauthorized(text="token required")
         ws = web.WebSocketResponse(heartbeat=10.0)
         await ws.prepare(request)
         self.sockets.add(ws)
@@ -151,28 +178,47 @@ class Console:
         rnd = await asyncio.get_running_loop().run_in_executor(
             None, commands.send, query, c.mission, target, cmd, expected, c.command_attempts, c.command_timeout_s)
         text = rnd.text()
-        self.model.log(time.monotonic(), "console", "command", "info" if rnd.ok else "error", text)
+        now = time.monotonic()
+        self.model.log(now, "console", "command", "info" if rnd.ok else "error", text)
+        if cmd.command == "set_goal" and cmd.goal_enu is not None and any(r.accepted for r in rnd.replies.values()):
+            self.model.on_goal_set(tuple(cmd.goal_enu), now)  # type: ignore[arg-type]
         return web.json_response(rnd.summary() | {"text": text})
 
     async def api_emergency(self, request: web.Request) -> web.Response:
         body = await self._body(request)
         target = self._target(body)
         action = str(body.get("action", ""))
+        if body.get("mission", self.config.cfg.mission) != self.config.cfg.mission:
+            raise web.HTTPConflict(text=f"this console flies mission {self.config.cfg.mission!r}, "
+                                        f"not {body.get('mission')!r}: refused")
+        try:
+            timeout_s = float(body.get("timeout_s", 3.0))
+        except (TypeError, ValueError):
+            raise web.HTTPBadRequest(text="timeout_s must be a number") from None
+        if not 0 < timeout_s <= 30:
+            raise web.HTTPBadRequest(text="timeout_s must be in (0, 30]")
+        verify = lambda aid, v: self.model.verify_vehicle(aid, v, time.monotonic())  # noqa: E731
+        g = self.model.geometry
+        position = lambda v: v.enu(g.origin)  # noqa: E731
         try:
             if target == "all":
-                results = await self.emergency.command_all(action)
+                results = await self.emergency.command_all(action, verify, position, timeout_s=timeout_s)
             else:
-                results = [await self.emergency.command(target, action)]
+                results = [await self.emergency.command(target, action, verify, position, timeout_s=timeout_s)]
         except EmergencyError as exc:
             raise web.HTTPBadRequest(text=str(exc)) from None
+        now = time.monotonic()
+        for r in results:
+            if r.accepted:
+                self.model.on_emergency(r.agent_id, action, now)
+            self.model.log(now, "console", "command", "warning" if r.accepted else "error", f"emergency {r.text()}")
         ok = bool(results) and all(r.accepted for r in results)
-        text = f"emergency {action}: " + ", ".join(f"agent {r.agent_id} {r.result}" for r in results)
-        self.model.log(time.monotonic(), "console", "command", "warning" if ok else "error", text)
+        text = f"emergency {action}: " + "; ".join(r.text() for r in results)
         return web.json_response({"ok": ok, "text": text, "results": [r.to_json() for r in results]})
 
     # ------------------------------------------------------------------ life cycle
     def app(self) -> web.Application:
-        app = web.Application(client_max_size=64 * 1024)
+        app = web.Application(client_max_size=64 * 1024, middlewares=[self.guard])
         app.add_routes([web.get("/", self.index), web.get("/static/{name}", self.static),
                         web.get("/ws", self.ws), web.get("/api/snapshot", self.api_snapshot),
                         web.post("/api/command", self.api_command), web.post("/api/emergency", self.api_emergency)])
@@ -188,11 +234,23 @@ class Console:
         site = web.TCPSite(runner, h.host, h.port)
         try:
             await site.start()
-            log.warning("console at http://%s/ (mission %s)", h.bind, self.config.cfg.mission)
+            if self.token is not None and self.config.cfg.token is None:
+                write_token(self.config.token_path, self.token)
+            made = self.token is not None and self.config.cfg.token is None
+            where = f"http://{h.bind}/" + (f"#token={self.token}" if made else "")
+            log.warning("console at %s (mission %s%s)", where, self.config.cfg.mission,
+                        f"; token in {self.config.token_path}" if made else "")
             await stop.wait()
         finally:
+            if self.token is not None and self.config.cfg.token is None:
+                self.config.token_path.unlink(missing_ok=True)
             for ws in list(self.sockets):
                 await ws.close()
             await runner.cleanup()
             self.emergency.close()
             self.feed.close()
+
+
+def _refuse(status: int, text: str) -> web.HTTPException:
+    cls = {401: web.HTTPUnauthorized, 403: web.HTTPForbidden, 421: web.HTTPMisdirectedRequest}[status]
+    return cls(text=text)

@@ -12,21 +12,33 @@ def _yn(v: Any) -> str:
     return "-" if v is None else ("yes" if v else "no")
 
 
-COLUMNS = ("agent", "card", "link", "mode", "armed", "battery", "safety", "position (m)", "step", "step s",
-           "solve s", "plan age s", "jam", "intf")
+COLUMNS = ("agent", "card", "companion", "heard s", "mode", "safety", "vehicle", "hb s", "ap mode", "armed",
+           "battery", "gps", "link", "position (m)", "from", "step", "solve s", "jam", "intf")
 
 
 def render(snap: dict[str, Any]) -> str:
     """A fixed-width table, one row per agent, then the estimate, truth, metrics and the last events."""
     rows = [list(COLUMNS)]
+    flags: list[str] = []
     for a in snap["agents"]:
-        pos = a["position"]
+        card = a.get("card") or {}
+        v = a.get("vehicle") or {}
+        pos = card.get("position", a["position"])
+        armed = v.get("armed", a["armed"]) if v else a["armed"]
+        bat = v.get("battery_fraction") if v and v.get("battery_fraction") is not None else a["battery_fraction"]
+        gps = "-" if not v or v.get("gps_fix") is None else f"{v['gps_fix']}D/{v['gps_satellites']}"
+        q = v.get("link_quality") if v else None
         rows.append([
-            str(a["id"]), a["state"].upper() if a["state"] != "ok" else "ok", _yn(a["autopilot_link_ok"]),
-            a["mode"] or "-", _yn(a["armed"]), _f(a["battery_fraction"], "{:.0%}"), a["safety_state"] or "-",
-            "-" if pos is None else f"{pos[0]:.0f},{pos[1]:.0f},{pos[2]:.0f}", _f(a["last_step"], "{}"),
-            _f(a["last_step_duration_s"], "{:.2f}"), _f(a["solve_time_s"], "{:.3f}"), _f(a["plan_age_s"]),
+            str(a["id"]), (card.get("severity") or a["state"]).upper() if card.get("severity") != "ok" else "ok",
+            a["state"], _f(a["status_age_s"]), a["mode"] or "-", a["safety_state"] or "-",
+            (v.get("state") or "-") if v else ("none" if a.get("has_link") else "-"),
+            _f(v.get("heartbeat_age_s") if v else None), (v.get("mode") or "-") if v else "-", _yn(armed),
+            _f(bat, "{:.0%}"), gps, _f(q, "{:.0%}"),
+            "-" if pos is None else f"{pos[0]:.0f},{pos[1]:.0f},{pos[2]:.0f}", card.get("position_source") or "-",
+            _f(a["last_step"], "{}"), _f(a["solve_time_s"], "{:.3f}"),
             "yes" if a["jamming"] else "no", "yes" if a["interfering"] else "no"])
+        flags += [f"agent {a['id']} {f['severity'].upper()}: {f['text']}" for f in card.get("flags", [])
+                  if f["severity"] != "info"]
     widths = [max(len(r[i]) for r in rows) for i in range(len(COLUMNS))]
     lines = [f"mission {snap['mission']}" + (f"  step {snap['clock']['step']}  t={snap['clock']['time_s']:.1f} s"
                                             if snap.get("clock") else "")]
@@ -35,9 +47,18 @@ def render(snap: dict[str, Any]) -> str:
         lines.append(f"links: zenoh {'encrypted' if links['zenoh_encrypted'] else 'NOT encrypted'}, "
                      f"mavlink {'signed' if links['mavlink_signed'] else 'NOT signed'}, "
                      f"console token {'on' if links['token'] else 'off'}")
+    run = snap.get("run") or {}
+    if run.get("text"):
+        lines.append(f"*** {run['text']} ***")
+    if snap.get("source"):
+        lines.append(f"from: {snap['source']}")
     lines += ["  ".join(c.ljust(w) for c, w in zip(r, widths)).rstrip() for r in rows]
     if len(rows) == 1:
         lines.append("(no agent heard)")
+    lines += flags
+    if snap.get("foreign_vehicles"):
+        lines.append("foreign system ids on the GCS link (not commanded): "
+                     + ", ".join(map(str, snap["foreign_vehicles"])))
     est = snap.get("estimate")
     if est:
         m = est["mean"]

@@ -65,7 +65,7 @@ def test_console_http_api_auth_validation_and_commands(tmp_path: Path) -> None:
                 async with http.get(base + "/static/app.js") as r:
                     assert r.status == 200
                 async with http.get(base + "/static/../config.py") as r:
-                    assert r.status == 404
+                    assert r.status in (401, 404)  # normalised to /config.py: not a route, and no token
                 async with http.get(base + "/api/snapshot") as r:
                     assert r.status == 401
                 async with http.get(base + "/api/snapshot", headers={"Authorization": "Bearer wrong"}) as r:
@@ -83,13 +83,30 @@ def test_console_http_api_auth_validation_and_commands(tmp_path: Path) -> None:
                     assert seen is not None and seen["position"] == [1.0, 2.0, 3.0] and seen["alive"] is True
                     assert snap["links"] == {"zenoh_encrypted": False, "mavlink_signed": False, "token": True,
                                              "http_bind": f"127.0.0.1:{HTTP}"}
+                    assert snap["run"]["state"] == "live"
                 post = base + "/api/command"
                 async with http.post(post, data="command=land", headers=auth) as r:
                     assert r.status == 415
                 async with http.post(post, json={"command": "land"}, headers=auth | {"Origin": "http://evil.example"}) as r:
                     assert r.status == 403
-                async with http.post(post, json={"command": "land"}) as r:
+                async with http.post(post, json={"command": "land"}) as r:  # no token, no Origin
+                    assert r.status == 403
+                async with http.post(post, json={"command": "land"}, headers={"Origin": base}) as r:
                     assert r.status == 401
+                # DNS rebinding: the attacker's name resolves to us, the Host header gives it away
+                async with http.get(base + "/", headers={"Host": f"rebind.attacker.test:{HTTP}"}) as r:
+                    assert r.status == 421
+                async with http.post(post, json={"command": "land"},
+                                     headers=auth | {"Host": f"rebind.attacker.test:{HTTP}",
+                                                     "Origin": f"http://rebind.attacker.test:{HTTP}"}) as r:
+                    assert r.status == 421
+                async with http.get(base + "/api/snapshot", headers=auth | {"Origin": "http://evil.example"}) as r:
+                    assert r.status == 403
+                try:  # a foreign page's WebSocket
+                    async with http.ws_connect(base + f"/ws?token={TOKEN}", origin="http://evil.example"):
+                        raise AssertionError("cross-origin WebSocket accepted")
+                except aiohttp.WSServerHandshakeError as exc:
+                    assert exc.status == 403
                 async with http.post(post, json={"command": "explode"}, headers=auth) as r:
                     assert r.status == 400 and "unknown command" in await r.text()
                 async with http.post(post, json={"command": "land", "target": 999}, headers=auth) as r:
@@ -177,3 +194,75 @@ def test_the_page_uses_the_token_from_its_address_and_shows_it(tmp_path: Path) -
         server.join(10)
         pub.undeclare()
         peer.close()
+
+
+def test_a_console_makes_a_token_by_default_and_gcs_status_goes_through_it(tmp_path: Path) -> None:
+    """No token configured: the console makes one (owner-only file), refuses without it; `gcs status` uses it."""
+    import subprocess
+    import sys
+    import threading
+
+    from companion.zenoh_io import open_session
+
+    port, zport = HTTP + 2, ZPORT + 2
+    cfg_path = tmp_path / "gcs.toml"
+    cfg_path.write_text(f'mission = "{M}"\nagents = [4, 5]\n[zenoh]\nconnect = ["tcp/127.0.0.1:{zport}"]\n'
+                        f'[http]\nbind = "127.0.0.1:{port}"\n')
+    cfg = gcs_config.load(cfg_path)
+    root = Path(__file__).resolve().parents[2]
+
+    def status() -> subprocess.CompletedProcess[str]:
+        return subprocess.run([sys.executable, "-m", "companion.cli.main", "gcs", "status", "--config", str(cfg_path),
+                               "--listen", "1"], capture_output=True, text=True, cwd=root, timeout=60)
+
+    peer = open_session([f"tcp/127.0.0.1:{zport}"], [])
+    nothing = status()  # nobody up: no console, nothing on Zenoh
+    assert nothing.returncode == 1 and "(no agent heard)" not in nothing.stdout, nothing.stdout + nothing.stderr
+    assert "listened 1 s" in nothing.stdout and "nothing heard from the team yet" in nothing.stdout
+    pub = peer.declare_publisher(schema.keys.status(M, 4))
+    loop = asyncio.new_event_loop()
+    stop = asyncio.Event()
+    server = threading.Thread(target=lambda: loop.run_until_complete(Console(cfg).serve(stop)), daemon=True)
+    server.start()
+    stop_pub = threading.Event()
+
+    def publish() -> None:  # the agent's 2 Hz status
+        while not stop_pub.wait(0.5):
+            pub.put(_status(time.time()))
+
+    pt = threading.Thread(target=publish, daemon=True)
+    pt.start()
+    try:
+        token_file = tmp_path / "gcs.token"
+        for _ in range(100):  # the server thread binds and writes its token
+            if token_file.exists():
+                break
+            time.sleep(0.05)
+        assert token_file.stat().st_mode & 0o077 == 0
+        token = token_file.read_text().strip()
+        assert len(token) >= 24
+
+        async def probe() -> tuple[int, int]:
+            async with aiohttp.ClientSession() as http:
+                async with http.get(f"http://127.0.0.1:{port}/api/snapshot") as r:
+                    without = r.status
+                async with http.get(f"http://127.0.0.1:{port}/api/snapshot",
+                                    headers={"Authorization": f"Bearer {token}"}) as r:
+                    with_token = r.status
+            return without, with_token
+
+        assert asyncio.run(probe()) == (401, 200)
+        time.sleep(1.5)  # a few of agent 4's statuses reach the console
+        st = status()
+        assert st.returncode == 0, st.stdout + st.stderr
+        assert f"from: console at http://127.0.0.1:{port}" in st.stdout
+        rows = {line.split()[0]: line.split()[2] for line in st.stdout.splitlines() if line[:1].isdigit()}
+        assert rows == {"4": "ok", "5": "unknown"}, st.stdout
+    finally:
+        stop_pub.set()
+        pt.join()
+        loop.call_soon_threadsafe(stop.set)
+        server.join(10)
+        pub.undeclare()
+        peer.close()
+    assert not (tmp_path / "gcs.token").exists()  # removed at exit

@@ -89,8 +89,9 @@ BASE = {"mission": "demo", "zenoh": {"connect": ["tcp/127.0.0.1:7447"]}}
 
 def test_binding_beyond_loopback_needs_a_token(tmp_path):
     p = tmp_path / "gcs.toml"
-    with pytest.raises(ConfigError, match="token is required"):
-        gcs_config.parse(BASE | {"http": {"bind": "0.0.0.0:8080"}}, p)
+    with pytest.raises(ConfigError, match="no_token.*token is required"):
+        gcs_config.parse(BASE | {"http": {"bind": "0.0.0.0:8080"}, "no_token": True}, p)
+    assert gcs_config.parse(BASE | {"http": {"bind": "0.0.0.0:8080"}}, p).token_path == tmp_path / "gcs.token"
     c = gcs_config.parse(BASE | {"http": {"bind": "0.0.0.0:8080"}, "token": "x" * 20}, p)
     assert c.links()["token"] is True
     assert gcs_config.parse(BASE, p).cfg.http.bind == "127.0.0.1:8080"
@@ -119,7 +120,7 @@ def test_signing_key_file_and_link_flags(tmp_path):
                                                 "http_bind": None}
     assert c.team == [2]
     key.write_text("short")
-    with pytest.raises(ConfigError, match="32 bytes"):
+    with pytest.raises(ConfigError, match="signing_key_file.*32 raw bytes or 64 hex digits"):
         gcs_config.parse(BASE | {"signing_key_file": str(key)}, tmp_path / "g.toml")
 
 
