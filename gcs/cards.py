@@ -8,7 +8,6 @@ from MAVLink; a lost vehicle link is an alarm whatever the companion says.
 """
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -33,12 +32,14 @@ class Card:
 
 
 def judge(companion: dict[str, Any], vehicle: dict[str, Any] | None, has_link: bool,
-          commanded: tuple[str, float] | None, verdict: tuple[bool, str] | None, now: float) -> Card:
+          commanded: tuple[str, float, bool] | None, verdict: tuple[bool, str] | None, now: float,
+          position_gap_m: float | None = None) -> Card:
     """`companion`: the card's companion fields (state, mode, armed, position); `vehicle`: `VehicleSeen.to_json`.
 
     `has_link`: the console has a MAVLink link configured for this agent; `commanded`:
-    the last emergency action and when; `verdict`: whether the vehicle is verified as
-    this mission's (`gcs.vehicles.verify`).
+    the last emergency action, when, and whether the vehicle has been seen in its mode since; `verdict`: whether the vehicle is verified as
+    this mission's (`gcs.vehicles.verify`); `position_gap_m`: how far the companion's
+    position is from where the vehicle said it was when the companion reported (None: not comparable).
     """
     flags: list[tuple[str, str]] = []
     c_state = companion["state"]
@@ -68,14 +69,17 @@ def judge(companion: dict[str, Any], vehicle: dict[str, Any] | None, has_link: b
         if companion.get("armed") is not None and companion["armed"] != vehicle["armed"]:
             flags.append(("warning", f"armed: companion {'yes' if companion['armed'] else 'no'}, "
                                      f"autopilot {'yes' if vehicle['armed'] else 'no'}"))
-        cp, vp = companion.get("position"), vehicle.get("position")
-        if cp is not None and vp is not None and math.dist(cp, vp) > POSITION_TOLERANCE_M:
-            flags.append(("warning", f"positions differ by {math.dist(cp, vp):.0f} m (companion vs autopilot)"))
+        if position_gap_m is not None and position_gap_m > POSITION_TOLERANCE_M:
+            flags.append(("warning", f"positions differ by {position_gap_m:.0f} m (companion vs autopilot)"))
     if commanded is not None and vehicle is not None:
-        action, at = commanded
+        action, at, reached = commanded
         want = EXPECTED_MODES.get(action, ())
         if vehicle["mode"] in want:
             flags.append(("info", f"autopilot in {vehicle['mode'].upper()} as commanded ({action})"))
+        elif reached and not vehicle["armed"]:
+            flags.append(("info", f"down and disarmed after the commanded {action.upper()}"))
+        elif reached:
+            flags.append(("warning", f"left the commanded {action.upper()}: autopilot in {vehicle['mode'].upper()}"))
         elif now - at > COMMAND_GRACE_S:
             flags.append(("alarm", f"commanded {action.upper()} not reached: autopilot in {vehicle['mode'].upper()}"))
     if verdict is not None and not verdict[0] and v_state in ("ok", "stale"):

@@ -23,10 +23,18 @@ def _config_arg(p: argparse.ArgumentParser, top: bool) -> None:
     p.add_argument("--config", default=None if top else argparse.SUPPRESS, help="console config TOML (config/gcs.toml)")
 
 
+def _replay_arg(p: argparse.ArgumentParser, top: bool) -> None:
+    p.add_argument("--replay", action="store_true", default=False if top else argparse.SUPPRESS,
+                   help="the feed is a recording (`trackjam replay`): badge the page REPLAY and send no commands")
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
     _config_arg(p, True)
+    _replay_arg(p, True)
     sub = p.add_subparsers(dest="gcs_action", metavar="ACTION")
-    _config_arg(sub.add_parser("serve", help="the web console (the default)"), False)
+    serve = sub.add_parser("serve", help="the web console (the default)")
+    _config_arg(serve, False)
+    _replay_arg(serve, False)
     s = sub.add_parser("status", help="one snapshot of the team as a terminal table")
     _config_arg(s, False)
     s.add_argument("--listen", type=float, default=3.0, help="seconds to listen before printing (default 3)")
@@ -57,6 +65,8 @@ def run(args: argparse.Namespace) -> int:
     except ConfigError as exc:
         raise UsageError(str(exc)) from exc
     action = getattr(args, "gcs_action", None) or "serve"
+    if getattr(args, "replay", False):
+        cfg.cfg = cfg.cfg.model_copy(update={"replay": True})
     from gcs.feed import FeedError
 
     try:

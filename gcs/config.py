@@ -27,6 +27,8 @@ class Strict(BaseModel):
 class ZenohIn(Strict):
     connect: Annotated[list[Endpoint], Field(min_length=1)]
     listen: list[Endpoint] = []
+    #: the team's certificates (`trackjam certs`): mTLS presenting the "console" identity; endpoints must be tls/...
+    tls_dir: str | None = None
 
 
 class HttpIn(Strict):
@@ -131,6 +133,10 @@ class GcsConfig:
     @property
     def zenoh_encrypted(self) -> bool:
         return all(e.startswith(("tls/", "quic/")) for e in self.cfg.zenoh.connect + self.cfg.zenoh.listen)
+
+    @property
+    def tls_dir(self) -> str | None:
+        return None if not self.cfg.zenoh.tls_dir else str(_resolve(self.path, self.cfg.zenoh.tls_dir))
 
     def links(self) -> dict[str, object]:
         """What the page shows about link security: reflects the configuration."""

@@ -51,7 +51,8 @@ class ZenohFeed:
         z = self.config.cfg.zenoh
         m = self.config.cfg.mission
         try:
-            self.session = s = open_session(z.listen, z.connect)
+            self.session = s = open_session(z.listen, z.connect, tls_dir=self.config.tls_dir, tls_name="console",
+                                            mission=m)
         except Exception as exc:  # zenoh raises its own ZError for a bad or busy endpoint
             raise FeedError(f"cannot open the Zenoh session (listen {z.listen}, connect {z.connect}): {exc}") from exc
         self._handles.append(s.declare_subscriber(f"{schema.KEY_PREFIX}/{m}/**", to_loop(loop, self._on_sample)))

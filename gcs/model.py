@@ -28,7 +28,7 @@ from companion.core.models import PointMassModel
 from companion.frames import GeodeticOrigin
 from companion.pipeline import fuse
 from gcs import cards
-from gcs.vehicles import VehicleSeen, Verdict, verify
+from gcs.vehicles import EXPECTED_MODES, VehicleSeen, Verdict, verify
 
 #: χ²(2) quantile for a 95 % confidence ellipse
 CHI2_2_95 = 5.991464547107979
@@ -170,9 +170,13 @@ class TeamModel:
     signing: bool = False  # the MAVLink links are signed with the team key
     replay: bool = False  # the feed is a recording: show it as such, offer no commands
     links: set[int] = field(default_factory=set)  # agents with a MAVLink link configured
-    commanded: dict[int, tuple[str, float]] = field(default_factory=dict)  # agent -> last emergency action, when
+    #: agent -> last emergency action, when, and whether the vehicle has been in its mode since
+    commanded: dict[int, tuple[str, float, bool]] = field(default_factory=dict)
     goal_set: tuple[tuple[float, float, float], float] | None = None  # the operator's goal, when it was accepted
     vehicle_states: dict[int, str] = field(default_factory=dict)
+    clock_at: float | None = None
+    #: a simulation clock silent this long: the run is over or stuck
+    clock_stopped_s: float = 5.0
     _seq: int = 0
 
     # ------------------------------------------------------------------ input
@@ -211,7 +215,7 @@ class TeamModel:
             self.agent(sid)
             self.log(now, str(sid), msg.category, msg.severity, msg.text, msg.step)
         elif isinstance(msg, schema.SimClock):
-            self.clock = msg
+            self.clock, self.clock_at = msg, now
         elif isinstance(msg, schema.SimTruth):
             self.truth, self.truth_at = msg, now
             self.truth_by_step[msg.step] = np.asarray(msg.target_state_enu, float)
@@ -289,33 +293,45 @@ class TeamModel:
     def _vehicle_json(self, v: VehicleSeen, now: float) -> dict[str, Any]:
         return v.to_json(now, self.geometry.origin, self.vehicle_stale_s, self.vehicle_lost_s)
 
+    def position_gap_m(self, agent_id: int, v: VehicleSeen | None, now: float) -> float | None:
+        """Companion's last position against the vehicle's own positions of the 2 s before it arrived (None: the
+        companion is not fresh, or no MAVLink positions then)."""
+        a = self.agents.get(agent_id)
+        if v is None or a is None or a.status is None or a.status.position_enu is None or a.status_at is None or \
+                a.judge(now, self.stale_after_s, self.lost_after_s) != "ok":
+            return None
+        return v.gap_m(self.geometry.origin, tuple(a.status.position_enu), a.status_at - 2.0, a.status_at + 0.2)
+
     def verify_vehicle(self, agent_id: int, v: VehicleSeen | None, now: float) -> Verdict:
         """Is `v` this mission's vehicle for `agent_id`? (`gcs.vehicles.verify` with this model's geometry and
         the companion's last position while its status is fresh.)"""
-        a = self.agents.get(agent_id)
-        cpos = None
-        if a is not None and a.status is not None and a.status.position_enu is not None and \
-                a.judge(now, self.stale_after_s, self.lost_after_s) == "ok":
-            cpos = tuple(a.status.position_enu)
         g = self.geometry
         return verify(v, agent_id, now, signing=self.signing, origin=g.origin if g.known else None,
                       area_min=g.area_min if g.known else None, area_max=g.area_max if g.known else None,
-                      companion_position=cpos, lost_s=self.vehicle_lost_s)
+                      companion_gap_m=self.position_gap_m(agent_id, v, now), lost_s=self.vehicle_lost_s)
 
     def on_emergency(self, agent_id: int, action: str, now: float) -> None:
         """An emergency action was acknowledged: the card watches for the mode it should bring."""
-        self.commanded[agent_id] = (action, now)
+        self.commanded[agent_id] = (action, now, False)
 
     def on_goal_set(self, goal_enu: tuple[float, float, float], now: float) -> None:
         """The team accepted a new assumed destination for the target: the map draws it from now on."""
         self.goal_set = (goal_enu, now)
 
     def mission_state(self, now: float) -> dict[str, Any]:
-        """live / ended / silent / waiting / replay, and the banner text the page and the table show."""
+        """live / ended / stopped / silent / waiting (and whether a replay), with the banner text the page and
+        the table show."""
         heard = [a.status_at for a in self.agents.values() if a.status_at is not None]
         last = max(heard) if heard else None
         if self.clock is not None and self.clock.final:
             st, text = "ended", f"MISSION OVER at step {self.clock.step} (t = {self.clock.sim_time_s:.0f} s)"
+        elif self.truth is not None and self.truth.target_landed:
+            st, text = "ended", f"MISSION OVER: the target landed (step {self.truth.step})"
+        elif self.clock_at is not None and now - self.clock_at > self.clock_stopped_s:
+            st, text = "stopped", (f"SIMULATION CLOCK STOPPED at step {self.clock.step if self.clock else '?'} "
+                                   f"({now - self.clock_at:.0f} s ago): the run is over or stuck")
+        elif self.vehicle_states and all(v == "lost" for v in self.vehicle_states.values()):
+            st, text = "silent", "ALL VEHICLE LINKS LOST"
         elif last is None:
             st, text = "waiting", "nothing heard from the team yet"
         elif now - last > self.lost_after_s:
@@ -392,10 +408,14 @@ class TeamModel:
             card["has_link"] = aid in self.links or aid in vehicles
             verdict = self.verify_vehicle(aid, v, now) if card["has_link"] else None
             card["verified"] = None if verdict is None else {"ok": verdict.ok, "reason": verdict.reason}
+            if aid in self.commanded and vj is not None and vj["mode"] in EXPECTED_MODES[self.commanded[aid][0]]:
+                self.commanded[aid] = self.commanded[aid][:2] + (True,)
             card["commanded"] = None if aid not in self.commanded else {
-                "action": self.commanded[aid][0], "age_s": now - self.commanded[aid][1]}
+                "action": self.commanded[aid][0], "age_s": now - self.commanded[aid][1],
+                "reached": self.commanded[aid][2]}
             card["card"] = cards.judge(card, vj, card["has_link"], self.commanded.get(aid),
-                                       None if verdict is None else (verdict.ok, verdict.reason), now).to_json()
+                                       None if verdict is None else (verdict.ok, verdict.reason), now,
+                                       self.position_gap_m(aid, v, now)).to_json()
         est = None
         if self.fused is not None:
             step, m, P, ids = self.fused

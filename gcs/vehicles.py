@@ -62,6 +62,9 @@ class VehicleSeen:
     signed: bool = False
     received: int = 0
     lost: int = 0
+    #: recent positions (receive time, lat, lon, alt AMSL): a companion's report is compared with the vehicle's
+    #: own position when the companion read it, not with the latest (lock-step SITL runs many times real time)
+    track: deque[tuple[float, float, float, float]] = field(default_factory=lambda: deque(maxlen=400))
     _seq: dict[int, int] = field(default_factory=dict)  # compid -> last sequence number
     _times: deque[float] = field(default_factory=lambda: deque(maxlen=2000))
 
@@ -93,6 +96,19 @@ class VehicleSeen:
         e = origin.enu_from_geodetic(self.lat_deg, self.lon_deg, self.alt_amsl_m)
         return float(e[0]), float(e[1]), float(e[2])
 
+    def gap_m(self, origin: GeodeticOrigin | None, point: tuple[float, ...], t_from: float, t_to: float) -> float | None:
+        """Least horizontal-and-vertical distance (m) from `point` (mission ENU) to where the vehicle said it was
+        between console times `t_from` and `t_to`; None without positions in that window."""
+        if origin is None:
+            return None
+        best = None
+        for t, lat, lon, alt in self.track:
+            if t_from <= t <= t_to:
+                e = origin.enu_from_geodetic(lat, lon, alt)
+                d = math.dist((float(e[0]), float(e[1]), float(e[2])), tuple(point)[0:3])
+                best = d if best is None or d < best else best
+        return best
+
     def home_enu(self, origin: GeodeticOrigin | None) -> tuple[float, float, float] | None:
         if origin is None or self.home is None:
             return None
@@ -122,14 +138,15 @@ class Verdict:
 
 def verify(v: VehicleSeen | None, agent_id: int, now: float, *, signing: bool, origin: GeodeticOrigin | None,
            area_min: tuple[float, ...] | None, area_max: tuple[float, ...] | None,
-           companion_position: tuple[float, ...] | None = None, margin_m: float = 50.0,
+           companion_gap_m: float | None = None, margin_m: float = 50.0,
            tolerance_m: float = 30.0, lost_s: float = 5.0) -> Verdict:
     """Is the vehicle heard under agent `agent_id`'s system id this mission's vehicle? Refuse when in doubt.
 
     With a signing key, only frames signed with the team's key are read at all, so
     a heartbeat is proof enough. Unsigned, the vehicle must be the only source of its
     system id, lie (and have its home) inside the mission's area widened by
-    `margin_m`, and sit within `tolerance_m` of where its companion last said it is.
+    `margin_m`, and have been within `tolerance_m` of where its companion last said it is
+    (`companion_gap_m`, see :meth:`VehicleSeen.gap_m`; None when the companion is not heard).
     """
     if v is None or v.heartbeat_at is None:
         return Verdict(False, f"agent {agent_id}: no heartbeat from its vehicle")
@@ -159,11 +176,9 @@ def verify(v: VehicleSeen | None, agent_id: int, now: float, *, signing: bool, o
     if home is not None and outside(home):
         return Verdict(False, f"agent {agent_id}: system {v.sysid} has its home outside this mission's area: "
                               "foreign vehicle refused")
-    if companion_position is not None:
-        d = math.dist(pos[0:3], tuple(companion_position)[0:3])
-        if d > tolerance_m:
-            return Verdict(False, f"agent {agent_id}: system {v.sysid} is {d:.0f} m from where companion {agent_id} "
-                                  "says its vehicle is: refused")
+    if companion_gap_m is not None and companion_gap_m > tolerance_m:
+        return Verdict(False, f"agent {agent_id}: system {v.sysid} is {companion_gap_m:.0f} m from where companion "
+                              f"{agent_id} says its vehicle is: refused")
     return Verdict(True, f"system {v.sysid} at {where}, inside the mission area")
 
 
@@ -238,6 +253,7 @@ class MavlinkCore:
             v.relative_alt_m = msg.relative_alt / 1000.0
             v.velocity_ned_m_s = (msg.vx / 100.0, msg.vy / 100.0, msg.vz / 100.0)
             v.position_at = now
+            v.track.append((now, v.lat_deg, v.lon_deg, v.alt_amsl_m))
         elif name == "HOME_POSITION":
             v.home = (msg.latitude * 1e-7, msg.longitude * 1e-7, msg.altitude / 1000.0)
         elif name == "SYS_STATUS":

@@ -208,7 +208,7 @@ function renderMap() {
   const bx = 14, by = H - 22;
   m.append(svg("rect", { x: bx - 4, y: by - 16 * k, width: bar * s + 40 * k, height: 26 * k, fill: "rgba(255,255,255,0.85)" }));
   m.append(svg("path", { id: "scale-bar", d: `M${bx},${by - 5}V${by}H${bx + bar * s}V${by - 5}`, fill: "none", stroke: "#000", "stroke-width": 2 }));
-  m.append(svg("text", { x: bx + bar * s + 4, y: by + 1, "font-size": 12 * k }, `${bar} m`));
+  m.append(svg("text", { id: "scale-label", x: bx + bar * s + 4, y: by + 1, "font-size": 12 * k }, `${bar} m`));
   const nx = W - 24, ny = H - 60 * k;   // bottom right, clear of the labels along the top
   m.append(svg("rect", { x: nx - 14 * k, y: ny - 16 * k, width: 28 * k, height: 56 * k, fill: "rgba(255,255,255,0.85)" }));
   m.append(svg("text", { x: nx, y: ny, "font-size": 12 * k, "text-anchor": "middle", "font-weight": 700 }, "N"));
@@ -341,6 +341,8 @@ function renderCards() {
       kv(vc, "GPS", v.gps_fix === null ? "-" : `${v.gps_fix >= 3 ? "3D fix" : "fix " + v.gps_fix}, ${v.gps_satellites} sats`);
       kv(vc, "link", v.link_quality === null ? "-" : `${Math.round(v.link_quality * 100)} % (${fmt(v.rate_hz, 0)} msg/s)${v.signed ? ", signed" : ""}`);
       kv(vc, "at", v.position ? v.position.map((x) => fmt(x, 0)).join(", ") + " m" : `${fmt(v.relative_alt_m, 1)} m rel.`);
+    } else {
+      for (const key of ["heartbeat", "mode", "armed", "battery", "GPS", "link", "at"]) kv(vc, key, "-");   // same height
     }
     // buttons: companion commands need a live companion; MAVLink ones need only the vehicle link
     const replay = snap.run.replay;

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
 
@@ -15,7 +16,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--impair", default="", help="degraded links without netem, e.g. 'loss=20,delay=50,jitter=20' "
                    "(%%, ms, ms) on every companion's Zenoh and MAVLink link (needs root; sim_bridge/impair.py)")
     p.add_argument("--console", action="store_true",
-                   help="also run the operator console (http://127.0.0.1:[sitl] console_port, default 8080)")
+                   help="also run the operator console (http://127.0.0.1:[sitl] console_port, default 8080); lock-step "
+                        "is then paced at --speed x real time and the console stays up after the mission until Ctrl-C")
+    p.add_argument("--speed", type=float, default=None,
+                   help="with --console: lock-step at most this many times real time (default 1; 0: unpaced)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -44,14 +48,28 @@ def run(args: argparse.Namespace) -> int:
         check_output_dir(out, sitl.min_free_mb)
     except (ScenarioFileError, OutputDirError) as exc:
         raise UsageError(str(exc)) from exc
+    if args.speed is not None and (not args.console or args.speed < 0):
+        raise UsageError("--speed needs --console and a value >= 0")
+    reported: list[Path] = []
+
+    def review(rec: Path) -> None:  # --console: the report first, then the console stays up until Ctrl-C
+        from sim_bridge.sitl.console import console_url, hold_console
+
+        reported.append(build_all(rec, out))
+        print(f"report: {reported[0]}", flush=True)
+        hold_console(console_url(out / "gcs.toml"), sys.stdout, lambda: True)
+
     try:
         rec = run_sitl(args.scenario, out, realtime=args.realtime, timeout_s=args.timeout, console=args.console,
-                       chaos=args.chaos, impair=args.impair)
+                       chaos=args.chaos, impair=args.impair, console_speed=args.speed,
+                       after_mission=review if args.console else None)
     except (ScenarioFileError, ChaosSpecError, ImpairSpecError) as exc:
         raise UsageError(str(exc)) from exc
     except SitlError as exc:
         print(f"trackjam sitl: {exc}")
         return 1
+    if reported:
+        return 0
     path = build_all(rec, out)
     print(f"report: {path}")
     return 0

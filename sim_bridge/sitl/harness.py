@@ -15,6 +15,7 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TextIO
@@ -128,10 +129,13 @@ def _python() -> list[str]:
 
 def run_sitl(scenario: str | Path, out_dir: str | Path, *, realtime: bool = False, timeout_s: float = 600.0,
              progress_stream: TextIO | None = sys.stderr, console: bool = False, chaos: str = "",
-             impair: str = "") -> Path:
+             impair: str = "", console_speed: float | None = None,
+             after_mission: Callable[[Path], None] | None = None) -> Path:
     """Fly the scenario; returns the MCAP recording's path. Raises SitlError when a part fails.
 
-    With `console`, the operator console runs too, as one more part (`gcs.toml` in the run directory).
+    With `console`, the operator console runs too, as one more part (`gcs.toml` in the run directory), and
+    lock-step is paced at `console_speed` x real time (default 1); `after_mission(recording)` then runs
+    once the other parts are stopped, with the console still up (e.g. to hold it for review).
     `chaos`: a `sim_bridge.sitl.chaos` spec (kill/restart companions, vehicle faults) applied on the
     mission clock; what was done is written to `chaos.jsonl` in the run directory.
     `impair`: a `sim_bridge.impair.parse_impair` spec (`loss=20,delay=50,jitter=20`): every companion in its own
@@ -164,11 +168,15 @@ def run_sitl(scenario: str | Path, out_dir: str | Path, *, realtime: bool = Fals
         parts.append(Part(f"companion{aid}", prefix + _python() + ["companion.cli.main", "--log-level", "INFO", "companion",
                                                            "--config", str(f)], out / "logs" / f"companion{aid}.log"))
     if console:
-        from sim_bridge.sitl.console import console_argv, write_console_config
+        from sim_bridge.sitl.console import DEFAULT_SPEED, console_argv, console_url, pace_for_people, write_console_config
 
-        parts.append(Part("console", console_argv(_python(), write_console_config(plan)), out / "logs" / "console.log"))
+        if not realtime:
+            pace_for_people(plan, DEFAULT_SPEED if console_speed is None else console_speed)
+        gcs_cfg = write_console_config(plan)
+        parts.append(Part("console", console_argv(_python(), gcs_cfg), out / "logs" / "console.log"))
         if progress_stream is not None:
-            progress_stream.write(f"console: http://127.0.0.1:{plan.sitl.console_port}/\n")
+            progress_stream.write(f"console: {console_url(gcs_cfg)}\n")
+    held: Part | None = None  # the console, kept up after the mission for `after_mission`
     from companion.zenoh_io import open_session
 
     progress = Progress()
@@ -227,17 +235,25 @@ def run_sitl(scenario: str | Path, out_dir: str | Path, *, realtime: bool = Fals
                     progress_stream.flush()
         for sub in subs:
             sub.undeclare()
+        if after_mission is not None:
+            held = next((p for p in parts if p.name == "console"), None)
     finally:
         if progress_stream is not None:
             progress_stream.write("\n")
         if session is not None:
             session.close()
-        _stop_all(parts)
+        _stop_all([p for p in parts if p is not held])
         if plan.netns is not None:
             plan.netns.down()
         if links is not None:
             (out / "links.json").write_text(json.dumps(links.summary(), indent=1))
             links.__exit__()
+    if after_mission is not None:
+        try:
+            after_mission(rec_path)
+        finally:
+            if held is not None:
+                _stop_all([held])
     return rec_path
 
 

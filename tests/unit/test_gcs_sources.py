@@ -1,6 +1,8 @@
 """The console's two sources of truth (companion Zenoh status, vehicle MAVLink), vehicle verification, web rules."""
 from __future__ import annotations
 
+import math
+
 import pytest
 from pymavlink.dialects.v20 import common as MV
 
@@ -82,7 +84,9 @@ def test_a_vehicle_of_another_mission_is_refused_and_ours_accepted():
     v = verify(other, 2, 1.5, signing=False, origin=ORIGIN, **AREA)
     assert not v.ok and "foreign vehicle refused" in v.reason
     # inside the area but not where our companion says vehicle 2 is
-    v = verify(ours, 2, 1.5, signing=False, origin=ORIGIN, companion_position=(250.0, 250.0, 30.0), **AREA)
+    gap = ours.gap_m(ORIGIN, (250.0, 250.0, 30.0), 0.0, 1.5)
+    assert gap == pytest.approx(math.dist((100.0, 100.0), (250.0, 250.0)), abs=0.1)
+    v = verify(ours, 2, 1.5, signing=False, origin=ORIGIN, companion_gap_m=gap, **AREA)
     assert not v.ok and "m from where companion 2 says" in v.reason
     # no geometry and no key: cannot tell, refused
     v = verify(ours, 2, 1.5, signing=False, origin=None, area_min=None, area_max=None)
@@ -92,6 +96,19 @@ def test_a_vehicle_of_another_mission_is_refused_and_ours_accepted():
     # a silent vehicle, none at all
     assert not verify(ours, 2, 9.0, signing=True, origin=ORIGIN, **AREA).ok
     assert not verify(None, 2, 1.0, signing=True, origin=ORIGIN, **AREA).ok
+
+
+def test_a_companion_report_is_compared_with_where_the_vehicle_was_when_it_was_read():
+    """Lock-step SITL runs ~10x real time: a 0.5 s old report is 75 m behind the latest position, not wrong."""
+    core, v = MavlinkCore(None), Vehicle(1, (0.0, 0.0, 30.0))
+    for i in range(20):  # 150 m/s of console time along east
+        v.enu = (7.5 * i, 0.0, 30.0)
+        core.on_datagram(v.frames(), ("127.0.0.1", 1), 10.0 + 0.05 * i)
+    seen = core.vehicles[1]
+    assert seen.enu(ORIGIN)[0] == pytest.approx(142.5, abs=0.1)
+    assert seen.gap_m(ORIGIN, (75.0, 0.0, 30.0), 9.0, 11.0) == pytest.approx(0.0, abs=0.1)
+    assert seen.gap_m(ORIGIN, (75.0, 40.0, 30.0), 9.0, 11.0) == pytest.approx(40.0, abs=0.1)
+    assert seen.gap_m(ORIGIN, (75.0, 0.0, 30.0), 20.0, 21.0) is None
 
 
 def test_two_sources_under_one_system_id_are_refused():
@@ -115,14 +132,19 @@ def test_a_card_flags_disagreement_between_companion_and_autopilot():
     assert ok.severity == "ok" and ok.flags == () and ok.position_source == "companion"
     land = cards.judge(_card(), _vj(mode="land"), True, None, (True, "ok"), 0.0)
     assert land.severity == "alarm" and ("alarm", "companion says tracking, autopilot in LAND") in land.flags
-    moved = cards.judge(_card(), _vj(pos=(40.0, 20.0, 30.0)), True, None, (True, "ok"), 0.0)
+    moved = cards.judge(_card(), _vj(pos=(40.0, 20.0, 30.0)), True, None, (True, "ok"), 0.0, position_gap_m=30.0)
     assert moved.severity == "warning" and "positions differ by 30 m" in moved.flags[0][1]
     # commanded LAND: fine while the grace runs, an alarm after, info once reached
-    assert cards.judge(_card(), _vj(), True, ("land", 0.0), (True, ""), 1.0).severity != "alarm"
-    late = cards.judge(_card(mode="land"), _vj(), True, ("land", 0.0), (True, ""), 5.0)
+    assert cards.judge(_card(), _vj(), True, ("land", 0.0, False), (True, ""), 1.0).severity != "alarm"
+    late = cards.judge(_card(mode="land"), _vj(), True, ("land", 0.0, False), (True, ""), 5.0)
     assert ("alarm", "commanded LAND not reached: autopilot in OFFBOARD") in late.flags
-    done = cards.judge(_card(mode="land"), _vj(mode="land"), True, ("land", 0.0), (True, ""), 5.0)
+    done = cards.judge(_card(mode="land"), _vj(mode="land"), True, ("land", 0.0, False), (True, ""), 5.0)
     assert done.severity == "ok" and done.flags[0][0] == "info"
+    # landed: PX4 drops to HOLD once disarmed on the ground, which is no alarm; back up in OFFBOARD is a warning
+    down = cards.judge(_card(mode="land", armed=False), _vj(mode="hold", armed=False), True, ("land", 0.0, True), (True, ""), 30.0)
+    assert down.flags == (("info", "down and disarmed after the commanded LAND"),)
+    up = cards.judge(_card(), _vj(), True, ("land", 0.0, True), (True, ""), 30.0)
+    assert ("warning", "left the commanded LAND: autopilot in OFFBOARD") in up.flags
 
 
 def test_a_lost_companion_leaves_its_vehicle_on_the_map_and_a_lost_vehicle_link_is_an_alarm():
@@ -169,6 +191,14 @@ def test_the_end_of_a_mission_is_a_banner_and_a_replay_is_badged():
     assert run["state"] == "ended" and run["text"].startswith("MISSION OVER at step 40")
     m.replay = True
     assert m.snapshot(0.3)["run"]["text"].startswith("REPLAY")
+    # a clock that stops without its final step (the bridge killed): over or stuck, said so
+    m = TeamModel("t")
+    m.on_message(status(1), 0.0)
+    m.on_message(schema.SimClock(sender="bridge", time_pertaining=9, time_sent=9, step=9, sim_time_s=9.0,
+                                 dt_s=1.0, mode="lockstep"), 0.0)
+    m.on_message(status(1), 5.5)
+    run = m.snapshot(6.0)["run"]
+    assert run["state"] == "stopped" and "SIMULATION CLOCK STOPPED at step 9" in run["text"]
     assert TeamModel("t").snapshot(0.0)["run"]["state"] == "waiting"
 
 
