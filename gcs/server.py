@@ -21,6 +21,7 @@ import logging
 import os
 import secrets
 import time
+from collections import deque
 from importlib import resources
 from typing import Any
 
@@ -34,6 +35,9 @@ from gcs.model import TeamModel
 from gcs.vehicles import VehicleSeen
 
 log = logging.getLogger(__name__)
+#: the review timeline keeps this many one-second snapshots (30 min)
+HISTORY_LEN = 1800
+HISTORY_METRIC_ROWS = 60
 STATIC = resources.files("gcs") / "static"
 STATIC_FILES = {"app.js": "application/javascript", "style.css": "text/css"}
 #: the page loads nothing from elsewhere and cannot be framed (a command console must not be clickjacked)
@@ -61,6 +65,9 @@ class Console:
         self.token: str | None = c.token or (None if c.no_token else secrets.token_urlsafe(24))
         self.hosts = websec.own_hosts(c.http.host, c.http.port, c.allowed_hosts)
         self.refused = 0
+        #: one snapshot a second for the review timeline: (sequence number, console time, JSON text)
+        self.history: deque[tuple[int, float, str]] = deque(maxlen=HISTORY_LEN)
+        self._history_seq = 0
 
     # ------------------------------------------------------------------ auth
     def authorized(self, request: web.Request) -> bool:
@@ -114,6 +121,38 @@ class Console:
 
     async def api_snapshot(self, request: web.Request) -> web.Response:
         return web.json_response(self.snapshot())
+
+    async def _record(self) -> None:
+        """One snapshot a second into the review timeline (no events; the last minute of metrics)."""
+        while True:
+            snap = self.snapshot(events_after=1 << 62)
+            snap["metrics"] = snap["metrics"][-HISTORY_METRIC_ROWS:]
+            self._history_seq += 1
+            self.history.append((self._history_seq, snap["now"], json.dumps(snap)))
+            await asyncio.sleep(1.0)
+
+    async def api_history(self, request: web.Request) -> web.Response:
+        """The timeline's extent: first and last sequence numbers, and the mission step and time of each end."""
+        if not self.history:
+            return web.json_response({"first": None, "last": None, "n": 0})
+
+        def end(item: tuple[int, float, str]) -> dict[str, Any]:
+            snap = json.loads(item[2])
+            c = snap.get("clock") or {}
+            return {"seq": item[0], "age_s": time.monotonic() - item[1], "step": c.get("step")}
+
+        return web.json_response({"first": end(self.history[0]), "last": end(self.history[-1]), "n": len(self.history)})
+
+    async def api_history_at(self, request: web.Request) -> web.Response:
+        try:
+            seq = int(request.match_info["seq"])
+        except ValueError:
+            raise web.HTTPBadRequest(text="sequence number expected") from None
+        if not self.history or not self.history[0][0] <= seq <= self.history[-1][0]:
+            raise web.HTTPNotFound(text=f"no snapshot {seq} in the timeline")
+        item = self.history[seq - self.history[0][0]]
+        return web.Response(text=item[2], content_type="application/json",
+                            headers={"X-Snapshot-Age": f"{time.monotonic() - item[1]:.3f}"})
 
     async def ws(self, request: web.Request) -> web.WebSocketResponse:
         ws = web.WebSocketResponse(heartbeat=10.0)
@@ -221,6 +260,7 @@ class Console:
         app = web.Application(client_max_size=64 * 1024, middlewares=[self.guard])
         app.add_routes([web.get("/", self.index), web.get("/static/{name}", self.static),
                         web.get("/ws", self.ws), web.get("/api/snapshot", self.api_snapshot),
+                        web.get("/api/history", self.api_history), web.get("/api/history/{seq}", self.api_history_at),
                         web.post("/api/command", self.api_command), web.post("/api/emergency", self.api_emergency)])
         return app
 
@@ -228,6 +268,7 @@ class Console:
         loop = asyncio.get_running_loop()
         self.feed.open(loop)
         await self.emergency.open()
+        recorder = loop.create_task(self._record())
         runner = web.AppRunner(self.app())
         await runner.setup()
         h = self.config.cfg.http
@@ -244,6 +285,7 @@ class Console:
         finally:
             if self.token is not None and self.config.cfg.token is None:
                 self.config.token_path.unlink(missing_ok=True)
+            recorder.cancel()
             for ws in list(self.sockets):
                 await ws.close()
             await runner.cleanup()

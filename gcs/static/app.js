@@ -8,10 +8,12 @@ if (token) sessionStorage.setItem("tj-token", token);
 let snap = null;          // the last snapshot
 let snapAt = 0;           // performance.now() when it arrived: ages count up from it between snapshots
 let online = false;
+let live = null;          // the latest pushed snapshot while reviewing an older one
+let review = null;        // {seq, step} of the snapshot shown from the timeline, null when live
 const events = [];
 const MAX_EVENTS = 1000;
-const trails = {};        // agent id -> [[t_ms, x, y], ...] of where the map drew it
-const TRAIL_MS = 90_000;
+const trails = {};        // agent id -> [[t, x, y], ...] of where the map drew it (t: mission seconds, else wall)
+const TRAIL_S = 40;
 // per-agent colours, used on the map, the trails, the altitude view and the cards (no red/green: those mean interference/jamming)
 const PALETTE = ["#1f77b4", "#ff7f0e", "#17a2b8", "#8c564b", "#e377c2", "#9e9d24", "#3949ab", "#f9a825", "#546e7a"];
 const colour = (id) => PALETTE[(Number(id) - 1) % PALETTE.length];
@@ -40,17 +42,25 @@ function connect() {
   ws.onopen = () => { online = true; };
   ws.onclose = () => { online = false; setTimeout(connect, 1000); };
   ws.onmessage = (m) => {
-    snap = JSON.parse(m.data);
+    const s = JSON.parse(m.data);
+    if (review) {   // reviewing: keep the events, show the old picture
+      for (const e of s.events) events.push(e);
+      live = s;
+      return;
+    }
+    snap = s;
     snapAt = performance.now();
     for (const e of snap.events) events.push(e);
     if (events.length > MAX_EVENTS) events.splice(0, events.length - MAX_EVENTS);
+    const t = snap.clock ? snap.clock.time_s : snapAt / 1000;   // lock-step runs faster than the wall clock
     for (const a of snap.agents) {
       const p = a.card.position;
       if (!p) continue;
       const tr = trails[a.id] || (trails[a.id] = []);
       const last = tr[tr.length - 1];
-      if (!last || Math.hypot(last[1] - p[0], last[2] - p[1]) > 0.5) tr.push([snapAt, p[0], p[1]]);
-      while (tr.length && snapAt - tr[0][0] > TRAIL_MS) tr.shift();
+      if (last && t < last[0]) tr.length = 0;   // a new run
+      if (!last || Math.hypot(last[1] - p[0], last[2] - p[1]) > 0.5) tr.push([t, p[0], p[1]]);
+      while (tr.length && t - tr[0][0] > TRAIL_S) tr.shift();
     }
     render();
   };
@@ -92,7 +102,7 @@ function niceStep(metres) {   // 1, 2, 5 x 10^k not above `metres`
 let k = 1;   // text and marker size factor: the map is drawn in 600 units whatever its width on screen
 function renderMap() {
   const m = document.getElementById("map");
-  k = Math.min(1.8, Math.max(1, 0.75 * W / Math.max(1, m.getBoundingClientRect().width)));
+  k = Math.min(2, Math.max(1, 0.9 * W / Math.max(1, m.getBoundingClientRect().width)));
   if (view.mode === "area") fitArea();
   else if (view.mode === "team") fitTeam();
   document.getElementById("view-mode").textContent =
@@ -315,6 +325,7 @@ function renderCards() {
     title.replaceChildren(name, el("span", { class: "sev" }, a.card.severity));
     const fl = card.querySelector(".flags");
     fl.replaceChildren(...a.card.flags.slice(0, 2).map((f) => el("li", { class: f.severity, title: f.text }, f.text)));
+    if (!a.card.flags.length) fl.append(el("li", { class: "none" }, a.card.severity === "unknown" ? "not heard yet" : "both sources agree"));
     if (a.card.flags.length > 2) fl.lastChild.textContent += ` (+${a.card.flags.length - 2} more)`;
     card.title = a.card.flags.map((f) => f.text).join("\n");
     // companion column
@@ -327,14 +338,14 @@ function renderCards() {
     kv(c, "armed", yn(a.armed));
     kv(c, "step", `${a.last_step ?? "-"} (${fmt(a.last_step_duration_s, 2)} s)`);
     kv(c, "solve", `${fmt(a.solve_time_s, 3)} s ${a.solve_status || ""}`);
-    kv(c, "jamming", `${yn(a.jamming)}${a.interfering ? ", INTERFERING" : ""}`);
+    kv(c, "jam", `${yn(a.jamming)}${a.interfering ? ", interfering" : ""}`);
     // vehicle column: what the autopilot itself says on the console's MAVLink link
     const vc = card.querySelector(".vehicle");
     vc.setAttribute("data-state", v ? v.state : "unknown");
     vc.replaceChildren(el("h3", {}, v ? `vehicle: ${v.state}` : (a.has_link ? "vehicle: not heard" : "vehicle: no link")));
     if (v) {
       kv(vc, "heartbeat", ageText(age(v.heartbeat_age_s), v.state === "ok"));
-      kv(vc, "mode", `${v.mode.toUpperCase()}${v.landed_state ? ", " + v.landed_state : ""}`);
+      kv(vc, "mode", `${v.mode.toUpperCase()}${v.landed_state && v.landed_state !== "in air" ? ", " + v.landed_state : ""}`);
       kv(vc, "armed", yn(v.armed));
       kv(vc, "battery", v.battery_fraction === null ? "unknown" : `${Math.round(v.battery_fraction * 100)} %` +
         (v.battery_voltage_v ? ` ${fmt(v.battery_voltage_v, 1)} V` : ""));
@@ -346,9 +357,11 @@ function renderCards() {
     }
     // buttons: companion commands need a live companion; MAVLink ones need only the vehicle link
     const replay = snap.run.replay;
-    for (const btn of card.querySelectorAll("button[data-cmd]")) btn.disabled = replay || a.state === "lost" || a.state === "unknown";
+    for (const btn of card.querySelectorAll("button[data-cmd]")) {
+      btn.disabled = replay || Boolean(review) || a.state === "lost" || a.state === "unknown";
+    }
     for (const btn of card.querySelectorAll("button[data-emergency]")) {
-      btn.disabled = replay || !v || v.state === "lost" || v.state === "unknown";
+      btn.disabled = replay || Boolean(review) || !v || v.state === "lost" || v.state === "unknown";
       btn.title = a.verified ? (a.verified.ok ? `verified: ${a.verified.reason}` : `will be refused: ${a.verified.reason}`) : "";
     }
   }
@@ -395,8 +408,13 @@ function renderHeader() {
   } else if (snap.run.state === "silent") {
     text = `NO COMPANION HEARD for ${fmt(age(snap.run.last_heard_age_s), 0)} s`;
   }
+  if (review) {
+    kind = "review";
+    text = `REVIEW of step ${review.step ?? "?"} (${fmt(review.age + since(), 0)} s ago): commands off; press Live to return`;
+  }
   b.setAttribute("data-kind", kind);
   b.textContent = text;
+  document.body.setAttribute("data-review", String(Boolean(review)));
   const r = document.getElementById("estimate-readout");
   const e = snap.estimate;
   if (e) {
@@ -411,7 +429,7 @@ function renderHeader() {
   const g = snap.geometry;
   document.getElementById("goal-now").textContent = g.goal ?
     `now: (${g.goal.map((x) => fmt(x, 0)).join(", ")}) from the ${g.goal_source}` : "now: unknown (constant-velocity model)";
-  for (const btn of document.querySelectorAll("#team-commands button")) btn.disabled = snap.run.replay;
+  for (const btn of document.querySelectorAll("#team-commands button")) btn.disabled = snap.run.replay || Boolean(review);
 }
 
 function render() {
@@ -456,6 +474,43 @@ document.getElementById("fit-area").addEventListener("click", () => { view.mode 
 document.getElementById("zoom-in").addEventListener("click", () => zoomAt(1.5, W / 2, H / 2));
 document.getElementById("zoom-out").addEventListener("click", () => zoomAt(1 / 1.5, W / 2, H / 2));
 
+// ------------------------------------------------------------------ review timeline: one snapshot a second, kept by the console
+const authHeaders = () => token ? { Authorization: `Bearer ${token}` } : {};
+const slider = document.getElementById("timeline");
+async function pollTimeline() {
+  try {
+    const r = await fetch("/api/history", { headers: authHeaders() });
+    if (!r.ok) return;
+    const h = await r.json();
+    if (!h.n) return;
+    const atEnd = !review;
+    slider.min = h.first.seq; slider.max = h.last.seq;
+    if (atEnd) slider.value = h.last.seq;
+    document.getElementById("timeline-at").textContent = review ? `step ${review.step ?? "?"}` :
+      `live (${Math.round(h.n / 60)} min kept, from step ${h.first.step ?? "-"})`;
+  } catch (err) { /* the console is gone: the banner says so */ }
+}
+slider.addEventListener("input", async () => {
+  if (Number(slider.value) >= Number(slider.max)) { goLive(); return; }
+  const r = await fetch(`/api/history/${slider.value}`, { headers: authHeaders() });
+  if (!r.ok) return;
+  const s = await r.json();
+  if (!review) live = snap;
+  review = { seq: Number(slider.value), step: s.clock ? s.clock.step : null, age: Number(r.headers.get("X-Snapshot-Age")) };
+  snap = s; snapAt = performance.now();
+  for (const k of Object.keys(trails)) delete trails[k];   // trails belong to the live picture
+  document.getElementById("timeline-at").textContent = `step ${review.step ?? "?"}`;
+  render();
+});
+function goLive() {
+  review = null;
+  if (live) { snap = live; snapAt = performance.now(); live = null; }
+  slider.value = slider.max;
+  render();
+}
+document.getElementById("go-live").addEventListener("click", goLive);
+setInterval(pollTimeline, 2000);
+
 // ------------------------------------------------------------------ commands
 function confirmThen(text, action) {
   const box = document.getElementById("confirm");
@@ -474,6 +529,7 @@ async function post(path, body) {
   try {
     const headers = { "Content-Type": "application/json" };
     if (token) headers["Authorization"] = `Bearer ${token}`;
+    if (review) throw new Error("reviewing an old picture: press Live first");
     const r = await fetch(path, { method: "POST", headers, body: JSON.stringify(body) });
     if (!r.ok) {
       res.setAttribute("data-ok", "false");

@@ -266,3 +266,85 @@ def test_a_console_makes_a_token_by_default_and_gcs_status_goes_through_it(tmp_p
         pub.undeclare()
         peer.close()
     assert not (tmp_path / "gcs.token").exists()  # removed at exit
+
+
+def test_a_replay_is_badged_offers_no_commands_and_the_timeline_scrubs_back(tmp_path: Path) -> None:
+    """`gcs --replay`: REPLAY badge, no command buttons, POSTs refused; one snapshot a second to scrub back to."""
+    import threading
+
+    from playwright.sync_api import sync_playwright
+
+    from companion.zenoh_io import open_session
+
+    port, zport = HTTP + 3, ZPORT + 3
+    cfg = gcs_config.parse({"mission": M, "zenoh": {"connect": [f"tcp/127.0.0.1:{zport}"]},
+                            "http": {"bind": f"127.0.0.1:{port}"}, "token": TOKEN, "replay": True}, tmp_path / "g.toml")
+    peer = open_session([f"tcp/127.0.0.1:{zport}"], [])
+    pub = peer.declare_publisher(schema.keys.status(M, 4))
+    loop = asyncio.new_event_loop()
+    stop = asyncio.Event()
+    server = threading.Thread(target=lambda: loop.run_until_complete(Console(cfg).serve(stop)), daemon=True)
+    server.start()
+    stop_pub = threading.Event()
+
+    def publish() -> None:  # the recorded agent's 2 Hz status, as `trackjam replay` re-publishes it
+        while not stop_pub.wait(0.5):
+            pub.put(_status(time.time()))
+
+    pt = threading.Thread(target=publish, daemon=True)
+    pt.start()
+    base = f"http://127.0.0.1:{port}"
+    auth = {"Authorization": f"Bearer {TOKEN}"}
+
+    async def http_checks() -> None:
+        async with aiohttp.ClientSession() as http:
+            for _ in range(100):  # the server thread binds its socket
+                try:
+                    async with http.get(base + "/api/snapshot", headers=auth) as r:
+                        assert (await r.json())["run"]["replay"] is True
+                        break
+                except aiohttp.ClientConnectorError:
+                    await asyncio.sleep(0.05)
+            for path, body in (("/api/command", {"command": "land"}), ("/api/emergency", {"action": "land", "target": 4})):
+                async with http.post(base + path, json=body, headers=auth) as r:
+                    assert r.status == 409 and "replay" in await r.text()
+            await asyncio.sleep(2.5)  # two or three timeline snapshots
+            async with http.get(base + "/api/history", headers=auth) as r:
+                h = await r.json()
+            assert h["n"] >= 2 and h["last"]["seq"] - h["first"]["seq"] == h["n"] - 1, h
+            async with http.get(base + f"/api/history/{h['first']['seq']}", headers=auth) as r:
+                old = await r.json()
+                assert r.status == 200 and float(r.headers["X-Snapshot-Age"]) >= 1.0 and old["mission"] == M
+            async with http.get(base + "/api/history/999999", headers=auth) as r:
+                assert r.status == 404
+            async with http.get(base + "/api/history") as r:
+                assert r.status == 401
+
+    try:
+        asyncio.run(http_checks())
+        with sync_playwright() as pw:
+            browser = pw.chromium.launch(executable_path="/usr/bin/chromium", args=[
+                "--no-sandbox", "--disable-background-networking", "--disable-gpu", "--disable-component-update",
+                "--no-first-run"])
+            page = browser.new_page(bypass_csp=True)
+            page.goto(f"{base}/#token={TOKEN}")
+            page.wait_for_selector('.agent-card[data-agent="4"]', timeout=15_000)
+            assert page.is_visible("#replay-badge") and page.inner_text("#banner").startswith("REPLAY")
+            assert not page.is_visible("#btn-land-all") and not page.is_visible(".agent-card button")
+            # scrub back: the banner says REVIEW, Live returns
+            page.wait_for_function("Number(document.querySelector('#timeline').max) - "
+                                   "Number(document.querySelector('#timeline').min) >= 2", timeout=15_000)
+            page.evaluate("() => { const s = document.querySelector('#timeline'); s.value = s.min; "
+                          "s.dispatchEvent(new Event('input')); }")
+            page.wait_for_selector('#banner[data-kind="review"]', timeout=5_000)
+            assert "REVIEW of step" in page.inner_text("#banner")
+            page.click("#go-live")
+            page.wait_for_selector('#banner[data-kind="replay"]', timeout=5_000)
+            browser.close()
+    finally:
+        stop_pub.set()
+        pt.join()
+        loop.call_soon_threadsafe(stop.set)
+        server.join(10)
+        pub.undeclare()
+        peer.close()

@@ -193,6 +193,13 @@ def test_sitl_console_config_points_at_every_endpoint_of_the_run(tmp_path):
     assert c.cfg.zenoh.listen == [] and c.cfg.http.bind == "127.0.0.1:18590"
     assert [(v.agent_id, v.url, v.sysid) for v in c.cfg.emergency] == [(i, "udpin:127.0.0.1:25400", i) for i in (1, 2, 3)]
     assert c.mission is not None and c.mission.mission == "demo" and c.team == [1, 2, 3]
+    # a token per run, in an owner-only file, carried by the address the harness prints
+    from sim_bridge.sitl.console import console_url, pace_for_people
+
+    assert c.cfg.token and (plan.out_dir / "gcs.toml").stat().st_mode & 0o077 == 0
+    assert console_url(plan.out_dir / "gcs.toml") == f"http://127.0.0.1:18590/#token={c.cfg.token}"
+    pace_for_people(plan, 2.5)
+    assert "max_speedup = 2.5" in plan.bridge_file.read_text()
 
 
 def test_sitl_console_config_in_the_many_hosts_layout_reaches_the_namespaces(tmp_path):
