@@ -17,7 +17,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    "(%%, ms, ms) on every companion's Zenoh and MAVLink link (needs root; sim_bridge/impair.py)")
     p.add_argument("--console", action="store_true",
                    help="also run the operator console (http://127.0.0.1:[sitl] console_port, default 8080); lock-step "
-                        "is then paced at --speed x real time and the console stays up after the mission until Ctrl-C")
+                        "is then paced at --speed x real time and, at a terminal, the console stays up after the "
+                        "mission until Ctrl-C")
     p.add_argument("--speed", type=float, default=None,
                    help="with --console: lock-step at most this many times real time (default 1; 0: unpaced)")
 
@@ -62,7 +63,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         rec = run_sitl(args.scenario, out, realtime=args.realtime, timeout_s=args.timeout, console=args.console,
                        chaos=args.chaos, impair=args.impair, console_speed=args.speed,
-                       after_mission=review if args.console else None)
+                       after_mission=review if args.console and sys.stdin.isatty() else None)
     except (ScenarioFileError, ChaosSpecError, ImpairSpecError) as exc:
         raise UsageError(str(exc)) from exc
     except SitlError as exc:
