@@ -487,7 +487,7 @@ async function pollTimeline() {
     slider.min = h.first.seq; slider.max = h.last.seq;
     if (atEnd) slider.value = h.last.seq;
     document.getElementById("timeline-at").textContent = review ? `step ${review.step ?? "?"}` :
-      `live (${Math.round(h.n / 60)} min kept, from step ${h.first.step ?? "-"})`;
+      `live (${h.n >= 120 ? Math.round(h.n / 60) + " min" : h.n + " s"} kept)`;
   } catch (err) { /* the console is gone: the banner says so */ }
 }
 slider.addEventListener("input", async () => {
