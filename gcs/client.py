@@ -49,8 +49,10 @@ def call(config: GcsConfig, path: str, body: dict[str, Any] | None = None, timeo
         with urllib.request.urlopen(req, timeout=timeout_s) as r:  # noqa: S310 (our own loopback console)
             return json.loads(r.read().decode())
     except urllib.error.HTTPError as exc:
+        hint = f" (its token is not in {config.token_path}: use the config that console was started with)" \
+            if exc.code == 401 else ""
         raise ConsoleRefused(f"console at {base_url(config)} refused: {exc.code} "
-                             f"{exc.read().decode(errors='replace')[:300]}") from None
+                             f"{exc.read().decode(errors='replace')[:300]}{hint}") from None
     except (urllib.error.URLError, ConnectionError, TimeoutError) as exc:
         reason = getattr(exc, "reason", exc)
         if isinstance(reason, ConnectionRefusedError) or isinstance(exc, ConnectionRefusedError):

@@ -129,6 +129,8 @@ def test_a_foreign_vehicle_is_refused_and_the_cli_goes_through_a_running_console
         assert refused.returncode == 1, refused.stdout + refused.stderr
         assert "land REFUSED" in refused.stdout and "foreign vehicle refused" in refused.stdout, refused.stdout
         assert _mode_of(2) not in ("LAND", "none")  # untouched (holding: nothing streams it setpoints)
+        _foreign_console_refuses_in_the_browser(foreign, tmp_path / "foreign.token", FOREIGN_HTTP + 1)
+        assert _mode_of(2) not in ("LAND", "none")
         console = subprocess.Popen([sys.executable, "-m", "companion.cli.main", "gcs", "--config", str(ours)],
                                    cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
         deadline = time.monotonic() + 30
@@ -155,3 +157,33 @@ def test_a_foreign_vehicle_is_refused_and_the_cli_goes_through_a_running_console
             print(out[-2000:])
         bridge.terminate()
         bridge.communicate(timeout=20)
+
+
+def _foreign_console_refuses_in_the_browser(cfg: Path, token_file: Path, http: int) -> None:
+    """The other mission's console: its cards say the vehicles are not verified, and its MAVLink land is refused."""
+    from playwright.sync_api import sync_playwright
+
+    console = subprocess.Popen([sys.executable, "-m", "companion.cli.main", "gcs", "--config", str(cfg)],
+                               cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline and not token_file.exists():
+            time.sleep(0.1)  # the console writes its token once it serves
+        token = token_file.read_text().strip()
+        with sync_playwright() as pw:
+            browser = pw.chromium.launch(executable_path="/usr/bin/chromium", args=[
+                "--no-sandbox", "--disable-background-networking", "--disable-gpu", "--no-first-run"])
+            page = browser.new_page(bypass_csp=True)
+            page.goto(f"http://127.0.0.1:{http}/#token={token}")
+            card = '.agent-card[data-agent="2"]'
+            page.wait_for_selector(card + '[data-vehicle="ok"][data-severity="alarm"]', timeout=20_000)
+            assert "foreign vehicle refused" in page.get_attribute(card, "title")
+            page.click(card + ' button[data-emergency="land"]')
+            page.click("#confirm-yes")
+            page.wait_for_selector('#cmd-result[data-ok="false"]', timeout=20_000)
+            res = page.inner_text("#cmd-result")
+            assert "agent 2 (system 2): land REFUSED" in res and "foreign vehicle refused" in res, res
+            browser.close()
+    finally:
+        console.send_signal(2)
+        console.communicate(timeout=20)
