@@ -302,13 +302,14 @@ class TeamModel:
             return None
         return v.gap_m(self.geometry.origin, tuple(a.status.position_enu), a.status_at - 2.0, a.status_at + 0.2)
 
-    def verify_vehicle(self, agent_id: int, v: VehicleSeen | None, now: float) -> Verdict:
+    def verify_vehicle(self, agent_id: int, v: VehicleSeen | None, now: float, gap_m: float | None = None) -> Verdict:
         """Is `v` this mission's vehicle for `agent_id`? (`gcs.vehicles.verify` with this model's geometry and
         the companion's last position while its status is fresh.)"""
         g = self.geometry
         return verify(v, agent_id, now, signing=self.signing, origin=g.origin if g.known else None,
                       area_min=g.area_min if g.known else None, area_max=g.area_max if g.known else None,
-                      companion_gap_m=self.position_gap_m(agent_id, v, now), lost_s=self.vehicle_lost_s)
+                      companion_gap_m=self.position_gap_m(agent_id, v, now) if gap_m is None else gap_m,
+                      lost_s=self.vehicle_lost_s)
 
     def on_emergency(self, agent_id: int, action: str, now: float) -> None:
         """An emergency action was acknowledged: the card watches for the mode it should bring."""
@@ -406,7 +407,8 @@ class TeamModel:
             vj = None if v is None else self._vehicle_json(v, now)
             card["vehicle"] = vj
             card["has_link"] = aid in self.links or aid in vehicles
-            verdict = self.verify_vehicle(aid, v, now) if card["has_link"] else None
+            gap = self.position_gap_m(aid, v, now)
+            verdict = self.verify_vehicle(aid, v, now, gap) if card["has_link"] else None
             card["verified"] = None if verdict is None else {"ok": verdict.ok, "reason": verdict.reason}
             if aid in self.commanded and vj is not None and vj["mode"] in EXPECTED_MODES[self.commanded[aid][0]]:
                 self.commanded[aid] = self.commanded[aid][:2] + (True,)
@@ -415,7 +417,7 @@ class TeamModel:
                 "reached": self.commanded[aid][2]}
             card["card"] = cards.judge(card, vj, card["has_link"], self.commanded.get(aid),
                                        None if verdict is None else (verdict.ok, verdict.reason), now,
-                                       self.position_gap_m(aid, v, now)).to_json()
+                                       gap).to_json()
         est = None
         if self.fused is not None:
             step, m, P, ids = self.fused
