@@ -23,9 +23,10 @@ from typing import Any, TextIO
 import numpy as np
 
 from companion import pipeline, schema
-from sim_bridge.impair import ImpairedLinks, ImpairError, ImpairSpecError
+from sim_bridge.impair import ImpairError, ImpairSpecError
 from sim_bridge.sitl.netns import NetnsError
 from sim_bridge.sitl.plan import RunPlan, prepare
+from sim_bridge.udp_relay import ImpairedLinks
 
 log = logging.getLogger(__name__)
 
@@ -129,7 +130,7 @@ def _python() -> list[str]:
 
 def run_sitl(scenario: str | Path, out_dir: str | Path, *, realtime: bool = False, timeout_s: float = 600.0,
              progress_stream: TextIO | None = sys.stderr, console: bool = False, chaos: str = "",
-             impair: str = "", console_speed: float | None = None,
+             impair: str = "", insecure: bool = False, console_speed: float | None = None,
              after_mission: Callable[[Path], None] | None = None) -> Path:
     """Fly the scenario; returns the MCAP recording's path. Raises SitlError when a part fails.
 
@@ -144,7 +145,7 @@ def run_sitl(scenario: str | Path, out_dir: str | Path, *, realtime: bool = Fals
     from sim_bridge.sitl.chaos import ChaosPlan, ChaosSpecError, parse_chaos
 
     chaos_plan = ChaosPlan(parse_chaos(chaos))
-    plan = prepare(scenario, out_dir, realtime=realtime)
+    plan = prepare(scenario, out_dir, realtime=realtime, insecure=insecure)
     unknown = sorted({a.agent for a in chaos_plan.actions} - set(plan.agent_files))
     if unknown:
         raise ChaosSpecError(f"chaos: no agent {unknown} in the scenario")
@@ -177,6 +178,8 @@ def run_sitl(scenario: str | Path, out_dir: str | Path, *, realtime: bool = Fals
         if progress_stream is not None:
             progress_stream.write(f"console: {console_url(gcs_cfg)}\n")
     held: Part | None = None  # the console, kept up after the mission for `after_mission`
+    if progress_stream is not None:
+        progress_stream.write(plan.security_line() + "\n")
     from companion.zenoh_io import open_session
 
     progress = Progress()
@@ -325,5 +328,5 @@ def _scenario_info(plan: RunPlan, realtime: bool) -> dict[str, Any]:
         "agent_ids": [a.id for a in sc.agents], "goal_m": list(sc.target.goal_m),
         "goal_size_m": list(sc.target.goal_size_m), "area_min_m": list(sc.area.min), "area_max_m": list(sc.area.max),
         "obstacles": [[list(o.min), list(o.max)] for o in sc.obstacles], "start_s": plan.sitl.warmup_s,
-        "flavours": plan.sitl.flavours or ["px4"] * len(sc.agents), "realtime": realtime, "seed": sc.seed,
+        "flavours": [a.flavour for a in sc.agents], "realtime": realtime, "seed": sc.seed,
     }
