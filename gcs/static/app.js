@@ -14,6 +14,8 @@ const events = [];
 const MAX_EVENTS = 1000;
 const trails = {};        // agent id -> [[t, x, y], ...] of where the map drew it (t: mission seconds, else wall)
 const TRAIL_S = 40;
+const stepTimes = {};     // agent id -> Map(step -> step duration s), from the companions' status
+const STEP_TIMES_KEPT = 300;
 // per-agent colours, used on the map, the trails, the altitude view and the cards (no red/green: those mean interference/jamming)
 const PALETTE = ["#1f77b4", "#ff7f0e", "#17a2b8", "#8c564b", "#e377c2", "#9e9d24", "#3949ab", "#f9a825", "#546e7a"];
 const colour = (id) => PALETTE[(Number(id) - 1) % PALETTE.length];
@@ -52,6 +54,12 @@ function connect() {
     snapAt = performance.now();
     for (const e of snap.events) events.push(e);
     if (events.length > MAX_EVENTS) events.splice(0, events.length - MAX_EVENTS);
+    for (const a of snap.agents) {
+      if (a.last_step === null || a.last_step_duration_s === null) continue;
+      const m = stepTimes[a.id] || (stepTimes[a.id] = new Map());
+      m.set(a.last_step, a.last_step_duration_s);
+      if (m.size > STEP_TIMES_KEPT) m.delete(m.keys().next().value);
+    }
     const t = snap.clock ? snap.clock.time_s : snapAt / 1000;   // lock-step runs faster than the wall clock
     for (const a of snap.agents) {
       const p = a.card.position;
@@ -281,6 +289,28 @@ function renderMetrics() {
   line("m-error", (r) => r.tracking_error_m, YE, "#1565c0");
 }
 
+function renderAgentMetrics() {
+  const m = document.getElementById("agent-metrics");
+  m.replaceChildren();
+  const Wm = 690, Hm = 120, pad = 24;
+  const series = Object.entries(stepTimes).filter(([, mp]) => mp.size);
+  if (!series.length) return;
+  const steps = series.flatMap(([, mp]) => [...mp.keys()]);
+  const k0 = Math.min(...steps), k1 = Math.max(k0 + 1, ...steps);
+  const yMax = Math.max(0.1, ...series.flatMap(([, mp]) => [...mp.values()]));
+  const Xm = (k) => pad + (k - k0) / (k1 - k0) * (Wm - 2 * pad);
+  const Ym = (v) => Hm - pad - v / yMax * (Hm - 2 * pad);
+  m.append(svg("line", { x1: pad, x2: Wm - pad, y1: Hm - pad, y2: Hm - pad, stroke: "#555" }));
+  m.append(svg("text", { x: 2, y: Ym(yMax) + 4, "font-size": 10 }, `${fmt(yMax, 2)} s`));
+  m.append(svg("text", { x: pad, y: Hm - 8, "font-size": 10 }, `step ${k0}`));
+  m.append(svg("text", { x: Wm - pad - 40, y: Hm - 8, "font-size": 10 }, `step ${k1}`));
+  for (const [id, mp] of series) {
+    const pts = [...mp.entries()].sort((a, b) => a[0] - b[0]).map(([k, v]) => `${Xm(k)},${Ym(v)}`).join(" ");
+    m.append(svg("polyline", { class: "agent-steptime", "data-agent": id, points: pts, fill: "none", stroke: colour(id),
+      "stroke-width": 1.5 }));
+  }
+}
+
 // ------------------------------------------------------------------ cards: companion | vehicle, flags, buttons
 function kv(box, k, v) {
   const d = el("div");
@@ -438,6 +468,7 @@ function render() {
   renderMap();
   renderSide();
   renderMetrics();
+  renderAgentMetrics();
   renderCards();
   renderEvents();
 }

@@ -211,6 +211,9 @@ def test_console_two_sources_emergency_kill_narrow_layouts_and_mission_end(tmp_p
                                     "`polygon.agent[data-agent=\"${i}\"]`).getAttribute('fill'), document.querySelector("
                                     "`polyline.trail[data-agent=\"${i}\"]`).getAttribute('stroke')])")
             assert len({c[1] for c in colours}) == 3 and all(c[1] == c[2] for c in colours), colours
+            plot = page.eval_on_selector_all("polyline.agent-steptime", "ps => ps.map(p => [p.dataset.agent, "
+                                             "p.getAttribute('stroke')])")
+            assert sorted(plot) == sorted([str(i), c[1]] for i, c in zip((1, 2, 3), colours)), (plot, colours)
             team_bar = page.text_content("#scale-label")
             page.click("#fit-area")
             area_bar = page.text_content("#scale-label")
@@ -299,8 +302,10 @@ def test_console_two_sources_emergency_kill_narrow_layouts_and_mission_end(tmp_p
             os.kill(frozen.pid, signal.SIGSTOP)
             t_stop = time.monotonic()
             try:
-                page.wait_for_selector('.agent-card[data-agent="1"][data-state="stale"]', state="attached", timeout=5_000)
-                figures["silent_to_stale_s"] = time.monotonic() - t_stop
+                # stale lasts 0.5 s (1.5 s to 2 s of silence): a loaded machine's 4 Hz push may step over it
+                page.wait_for_selector('.agent-card[data-agent="1"][data-state="stale"], '
+                                       '.agent-card[data-agent="1"][data-state="lost"]', state="attached", timeout=5_000)
+                figures["silent_to_stale_or_lost_s"] = time.monotonic() - t_stop
                 page.wait_for_selector('.agent-card[data-agent="1"][data-state="lost"]', state="attached", timeout=5_000)
                 figures["silent_to_lost_s"] = time.monotonic() - t_stop
             finally:
