@@ -218,3 +218,16 @@ def test_sitl_console_config_in_the_many_hosts_layout_reaches_the_namespaces(tmp
     assert c.cfg.zenoh.connect == ["tcp/10.77.9.1:18400"] + [f"tcp/10.77.9.{10 + i}:{18400 + i}" for i in (1, 2, 3)]
     assert {v.url for v in c.cfg.emergency} == {"udpin:10.77.9.1:25400"}
     assert c.cfg.http.bind == "127.0.0.1:8080"
+
+
+def test_the_console_is_held_for_review_until_stopped():
+    import io
+    import threading
+
+    from sim_bridge.sitl.console import hold_console
+
+    stop, out = threading.Event(), io.StringIO()
+    threading.Timer(0.2, stop.set).start()
+    hold_console("http://127.0.0.1:8080/#token=t", out, lambda: True, stop)
+    assert "stays up for review at http://127.0.0.1:8080/#token=t  (Ctrl-C to end)" in out.getvalue()
+    hold_console("u", None, lambda: False)  # the console exited: no wait
