@@ -140,7 +140,8 @@ class GcsConfig:
     def links(self) -> dict[str, object]:
         """What the page shows about link security: reflects the configuration."""
         return {"zenoh_encrypted": self.zenoh_encrypted, "mavlink_signed": self.signing_key is not None,
-                "token": self.cfg.token is not None, "http_bind": self.cfg.http.bind}
+                "token": self.cfg.token is not None or not self.cfg.no_token,  # given, or made at start
+                "http_bind": self.cfg.http.bind}
 
 
 def _resolve(base: Path, p: str) -> Path:

@@ -116,8 +116,9 @@ def test_signing_key_file_and_link_flags(tmp_path):
     c = gcs_config.parse(BASE | {"signing_key_file": str(key), "zenoh": {"connect": ["tls/10.0.0.2:7447"]},
                                  "emergency": [{"agent_id": 2, "url": "udpin:127.0.0.1:14550"}]}, tmp_path / "g.toml")
     assert c.signing_key == bytes([0xAB]) * 32
-    assert c.links() | {"http_bind": None} == {"zenoh_encrypted": True, "mavlink_signed": True, "token": False,
-                                                "http_bind": None}
+    assert c.links() | {"http_bind": None} == {"zenoh_encrypted": True, "mavlink_signed": True, "token": True,
+                                                "http_bind": None}  # no token given: the console makes one
+    assert gcs_config.parse(BASE | {"no_token": True}, tmp_path / "g.toml").links()["token"] is False
     assert c.team == [2]
     key.write_text("short")
     with pytest.raises(ConfigError, match="signing_key_file.*32 bytes \\(raw\\) or 64 hex digits"):
