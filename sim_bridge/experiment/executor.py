@@ -97,10 +97,11 @@ def run_jobs(
         try:
             for fut in as_completed(list(futures)):
                 job = futures.pop(fut)
-                if fut.status != "finished":
-                    exc = fut.exception()
-                    raise SweepRunError(f"trial {job.trial_id} failed: {type(exc).__name__}: {exc}")
-                on_result(job, fut.result())
+                try:  # waits if the result was lost with its worker after it finished: the scheduler reruns it
+                    summary = fut.result()
+                except Exception as exc:  # the trial's own error, or KilledWorker after repeated worker deaths
+                    raise SweepRunError(f"trial {job.trial_id} failed: {type(exc).__name__}: {exc}") from exc
+                on_result(job, summary)
                 fut.release()
         finally:
             if futures:
