@@ -15,6 +15,9 @@ same trial to one cluster share its result, and a different scenario never does.
 from __future__ import annotations
 
 import logging
+import os
+import socket
+import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -40,12 +43,20 @@ class TrialJob:
 
 
 def run_trial(scenario: dict[str, Any]) -> dict[str, Any]:
-    """The task: one closed-loop experiment and its report summary (no I/O)."""
+    """The task: one closed-loop experiment and its report summary (no file I/O)."""
     from sim_bridge.experiment.runner import run_experiment
     from sim_bridge.experiment.scenario import ScenarioIn
     from sim_bridge.report.report import build_report
 
     return build_report(run_experiment(ScenarioIn.model_validate(scenario)))["summary"]
+
+
+def timed_trial(scenario: dict[str, Any]) -> tuple[dict[str, Any], dict[str, Any]]:
+    """`run_trial` and where and how long it ran (wall and CPU seconds: the CPU time does not grow with load)."""
+    wall, cpu = time.perf_counter(), time.process_time()
+    summary = run_trial(scenario)
+    return summary, {"wall_s": round(time.perf_counter() - wall, 3), "cpu_s": round(time.process_time() - cpu, 3),
+                     "worker": f"{socket.gethostname()}:{os.getpid()}"}
 
 
 @contextmanager
@@ -83,25 +94,25 @@ def _client(scheduler: str | None, workers: int, Client: Any, LocalCluster: Any)
 
 
 def run_jobs(
-    jobs: list[TrialJob], on_result: Callable[[TrialJob, dict[str, Any]], None],
+    jobs: list[TrialJob], on_result: Callable[[TrialJob, dict[str, Any], dict[str, Any]], None],
     scheduler: str | None = None, workers: int = 2,
 ) -> None:
-    """Run every job as a task; `on_result(job, summary)` once per job, in completion order.
+    """Run every job as a task; `on_result(job, summary, timing)` once per job, in completion order.
 
     The first failed trial cancels the rest and raises SweepRunError naming it; the
     results already handed to `on_result` stay (a rerun resumes)."""
     from distributed import as_completed
 
     with dask_client(scheduler, max(1, min(workers, len(jobs)))) as client:
-        futures = {client.submit(run_trial, j.scenario, key=j.key, retries=0): j for j in jobs}
+        futures = {client.submit(timed_trial, j.scenario, key=j.key, retries=0): j for j in jobs}
         try:
             for fut in as_completed(list(futures)):
                 job = futures.pop(fut)
                 try:  # waits if the result was lost with its worker after it finished: the scheduler reruns it
-                    summary = fut.result()
+                    summary, timing = fut.result()
                 except Exception as exc:  # the trial's own error, or KilledWorker after repeated worker deaths
                     raise SweepRunError(f"trial {job.trial_id} failed: {type(exc).__name__}: {exc}") from exc
-                on_result(job, summary)
+                on_result(job, summary, timing)
                 fut.release()
         finally:
             if futures:

@@ -338,9 +338,10 @@ def run_sweep(
     if progress is not None:
         progress(done, total)
 
-    def write(job: Any, summary: dict[str, Any]) -> None:
+    def write(job: Any, summary: dict[str, Any], timing: dict[str, Any]) -> None:
         nonlocal done
-        write_json_atomic(Path(job.path), {**summary, "trial": {"id": job.trial_id, "scenario_sha256": job.sha256}})
+        write_json_atomic(Path(job.path), {**summary, "trial": {"id": job.trial_id, "scenario_sha256": job.sha256,
+                                                                **timing}})
         done += 1
         if on_trial is not None:
             on_trial(job.trial_id)
