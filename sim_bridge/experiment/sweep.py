@@ -145,9 +145,9 @@ class Sweep:
         for key, values in self.grid.items():
             if _in_keys(key, SAMPLED_KEYS) and key not in SWEEP_GRID_KEYS:
                 raise ScenarioError(f"grid.{key}: sampled per trial by the sweep, cannot be a grid key")
-            if key in SWEEP_GRID_KEYS and not all(isinstance(v, int) and not isinstance(v, bool) and v >= 1 - (key == "seed")
-                                                  for v in values):
-                raise ScenarioError(f"grid.{key}: expected integers, got {values!r}")
+            low = {"agents": 1, "seed": 0}.get(key)
+            if low is not None and not all(isinstance(v, int) and not isinstance(v, bool) and v >= low for v in values):
+                raise ScenarioError(f"grid.{key}: expected integers >= {low}, got {values!r}")
             if len(set(map(repr, values))) != len(values):
                 raise ScenarioError(f"grid.{key}: repeated values {values!r}")
         self.points = self._expand()
@@ -198,7 +198,8 @@ class Sweep:
         for p in points:  # every point's scenario validates before any trial runs
             backend = trial_scenario(self, p, 0).planner.backend
             if backend not in available_backends():
-                raise ScenarioError(f"{'--set: ' if self.sets else ''}planner.backend: unknown backend {backend!r}; "
+                where = "--set" if self.sets and backend == self.base.planner.backend else f"grid point {p.name}"
+                raise ScenarioError(f"{where}: planner.backend: unknown backend {backend!r}; "
                                     f"choose from {available_backends()}")
         return points
 
