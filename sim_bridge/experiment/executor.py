@@ -62,20 +62,20 @@ def timed_trial(scenario: dict[str, Any]) -> tuple[dict[str, Any], dict[str, Any
 @contextmanager
 def dask_client(scheduler: str | None, workers: int) -> Iterator[Any]:
     """A client of `scheduler`, or of a local cluster of `workers` single-threaded processes."""
-    from distributed import Client, LocalCluster
-
     quiet = logging.getLogger("distributed")  # its INFO chatter (cluster start, clients) is not the sweep's output
     level = quiet.level
     quiet.setLevel(max(logging.WARNING, logging.getLogger().getEffectiveLevel()))
     try:
-        with _client(scheduler, workers, Client, LocalCluster) as client:
+        with _client(scheduler, workers) as client:
             yield client
     finally:
         quiet.setLevel(level)
 
 
 @contextmanager
-def _client(scheduler: str | None, workers: int, Client: Any, LocalCluster: Any) -> Iterator[Any]:
+def _client(scheduler: str | None, workers: int) -> Iterator[Any]:
+    from distributed import Client, LocalCluster
+
     if scheduler is None:
         with LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, host="127.0.0.1",
                           dashboard_address=None, silence_logs=logging.CRITICAL) as cluster, Client(cluster) as client:
