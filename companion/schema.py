@@ -24,6 +24,7 @@ key                                from → to               payload
 ``cmd/<id>``, ``cmd/all``          gcs → companion (query) :class:`Command` → :class:`CommandReply`
 ``sim/clock``                      bridge → all            :class:`SimClock`
 ``sim/radar/<id>``                 bridge → companion id   :class:`SimRadar`
+``agent/<id>/radar_scan``          radar driver → id       :class:`RadarScan` (field radar, sensor frame)
 ``sim/truth/state``                bridge → recorder       :class:`SimTruth`
 ``sim/truth/events``               bridge → recorder       :class:`SimTruthEvents`
 ``sim/step_done/<id>``             companion → bridge      :class:`StepDone`
@@ -241,6 +242,48 @@ class SimRadar(_Message):
         return self
 
 
+class RadarDetection(BaseModel):
+    """One return in the radar's own frame (x boresight, y right, z down): range, azimuth (positive to the
+    right), elevation (positive up), each with its 1-σ noise, as the sensor reports it."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
+    range_m: Annotated[float, Field(gt=0, le=1e5, allow_inf_nan=False)]
+    azimuth_rad: Annotated[float, Field(ge=-3.1416, le=3.1416, allow_inf_nan=False)]
+    elevation_rad: Annotated[float, Field(ge=-1.5708, le=1.5708, allow_inf_nan=False)]
+    sigma_range_m: Annotated[float, Field(gt=0, le=1e3, allow_inf_nan=False)]
+    sigma_azimuth_rad: Annotated[float, Field(gt=0, le=3.1416, allow_inf_nan=False)]
+    sigma_elevation_rad: Annotated[float, Field(gt=0, le=3.1416, allow_inf_nan=False)]
+
+
+class ScanVolume(BaseModel):
+    """The volume one scan covered, in the sensor frame: the negative information of "no return" holds there only."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
+    max_range_m: Annotated[float, Field(gt=0, le=1e5, allow_inf_nan=False)]
+    azimuth_min_rad: Annotated[float, Field(ge=-3.1416, le=3.1416, allow_inf_nan=False)] = -3.1416
+    azimuth_max_rad: Annotated[float, Field(ge=-3.1416, le=3.1416, allow_inf_nan=False)] = 3.1416
+    elevation_min_rad: Annotated[float, Field(ge=-1.5708, le=1.5708, allow_inf_nan=False)] = -1.5708
+    elevation_max_rad: Annotated[float, Field(ge=-1.5708, le=1.5708, allow_inf_nan=False)] = 1.5708
+
+    @model_validator(mode="after")
+    def _ordered(self) -> "ScanVolume":
+        if self.azimuth_min_rad > self.azimuth_max_rad or self.elevation_min_rad > self.elevation_max_rad:
+            raise ValueError("scan volume limits must be min <= max")
+        return self
+
+
+class RadarScan(_Message):
+    """One completed scan of a field radar (driver → companion): the volume it covered and what it found.
+
+    ``time_pertaining`` is the scan's measurement time on the mission clock; ``detections`` empty is an
+    explicit empty scan (negative information inside ``volume``). Sender: the drone's own agent id."""
+
+    kind: Literal["radar_scan"] = "radar_scan"
+    sensor: Annotated[str, Field(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_.:-]+$")]
+    volume: ScanVolume
+    detections: Annotated[tuple[RadarDetection, ...], Field(max_length=64)] = ()
+
+
 class AgentTruth(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
     agent_id: AgentId
@@ -290,7 +333,7 @@ class SimFault(_Message):
 
 Message = Annotated[
     Union[Estimate, Plan, Status, Event, Command, CommandReply, SimClock, SimRadar, SimTruth, SimTruthEvents,
-          StepDone, SimFault],
+          StepDone, SimFault, RadarScan],
     Field(discriminator="kind"),
 ]
 _ADAPTER: TypeAdapter[Any] = TypeAdapter(Message)
@@ -357,14 +400,14 @@ def format_errors(exc: ValidationError) -> str:
 _MISSION_RE = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
 _KEY_RE = re.compile(
     r"^trackjam/(?P<mission>[A-Za-z0-9_-]{1,64})/(?:"
-    r"agent/(?P<agent>[0-9]+)/(?P<topic>estimate|plan|status|event)"
+    r"agent/(?P<agent>[0-9]+)/(?P<topic>estimate|plan|status|event|radar_scan)"
     r"|sim/(?P<simtopic>radar|step_done|fault)/(?P<simid>[0-9]+)"
     r"|sim/(?P<simflat>clock|truth/state|truth/events)"
     r"|cmd/(?P<cmd>[0-9]+|all)"
     r"|alive/(?P<alive>[0-9]+))$"
 )
 _KEY_KIND: dict[str, type[_Message]] = {
-    "estimate": Estimate, "plan": Plan, "status": Status, "event": Event,
+    "estimate": Estimate, "plan": Plan, "status": Status, "event": Event, "radar_scan": RadarScan,
     "radar": SimRadar, "step_done": StepDone, "fault": SimFault,
     "clock": SimClock, "truth/state": SimTruth, "truth/events": SimTruthEvents,
 }
@@ -423,6 +466,10 @@ class keys:
     def cmd(mission: str, agent_id: int | Literal["all"]) -> str:
         target = "all" if agent_id == "all" else keys._id(agent_id)  # type: ignore[arg-type]
         return f"{keys._m(mission)}/cmd/{target}"
+
+    @staticmethod
+    def radar_scan(mission: str, agent_id: int) -> str:
+        return f"{keys._m(mission)}/agent/{keys._id(agent_id)}/radar_scan"
 
     @staticmethod
     def sim_clock(mission: str) -> str:
