@@ -82,6 +82,15 @@ def target_position_enu(y_sensor: Array, pose: Pose, mounting: Mounting) -> Arra
     return np.asarray(pose.position_enu_m, float) + pose.body_to_enu() @ r_body
 
 
+def sensor_return(target_enu: Array, pose: Pose, mounting: Mounting) -> Array:
+    """[ρ, α, ε] in the sensor frame of a target at `target_enu`: the inverse of `target_position_enu`
+    (what a radar on this airframe reads; the SITL bridge's field radar)."""
+    R_enu_sensor = pose.body_to_enu() @ mounting.rotation()
+    origin = np.asarray(pose.position_enu_m, float) + pose.body_to_enu() @ np.asarray(mounting.lever_arm_frd_m, float)
+    d = R_enu_sensor.T @ (np.asarray(target_enu, float) - origin)
+    return np.array([np.linalg.norm(d), np.arctan2(d[1], d[0]), np.arctan2(-d[2], np.hypot(d[0], d[1]))])
+
+
 def position_jacobian(y_sensor: Array, pose: Pose, mounting: Mounting) -> Array:
     """∂p_enu/∂(ρ, α, ε) (3×3), for carrying the sensor's noise into the world frame."""
     rho, az, el = (float(v) for v in y_sensor)

@@ -215,3 +215,42 @@ def test_schema_refuses_a_radar_scan_under_another_agents_key_or_with_nan() -> N
     bad = schema.encode(s).replace(b'"range_m":12.0', b'"range_m":NaN')
     with pytest.raises(schema.SchemaError):
         schema.decode(bad)
+
+
+def test_the_bridges_radar_reads_what_the_companions_transform_undoes() -> None:
+    from sim_bridge.field_radar import simulate_scan
+
+    rng = np.random.default_rng(3)
+    vol = schema.ScanVolume(max_range_m=25.0, azimuth_min_rad=-1.2, azimuth_max_rad=1.2, elevation_min_rad=-0.8,
+                            elevation_max_rad=0.8)
+    tiny = np.array([1e-6, 1e-9, 1e-9])
+    fwd_ned = Rotation.from_euler("ZYX", [POSE.yaw_rad, POSE.pitch_rad, POSE.roll_rad]).apply([12.0, 1.0, 0.5])
+    target = POSE.position_enu_m + C_ENU_NED @ fwd_ned
+    scan = simulate_scan(10.0, 2, target, POSE, MOUNT, vol, 20.0, tiny, rng)
+    assert len(scan.detections) == 1
+    d = scan.detections[0]
+    back = target_position_enu(np.array([d.range_m, d.azimuth_rad, d.elevation_rad]), POSE, MOUNT)
+    np.testing.assert_allclose(back, target, atol=1e-4)
+    behind = POSE.position_enu_m - C_ENU_NED @ fwd_ned
+    assert simulate_scan(10.0, 2, behind, POSE, MOUNT, vol, 20.0, tiny, rng).detections == ()
+
+
+def test_sapient_over_a_real_tcp_socket() -> None:
+    import socket as so
+
+    from sim_bridge.field_radar import SapientSender
+
+    srv = so.socket()
+    srv.bind(("127.0.0.1", 0))
+    srv.listen(1)
+    d = _dec()
+    tx = SapientSender("127.0.0.1", srv.getsockname()[1], d.node_id)
+    tx.send(_scan(10.0, [(12.0, 0.3, -0.1)]))
+    conn, _ = srv.accept()
+    tx.send(_scan(11.0, []))
+    conn.settimeout(2.0)
+    out: list[schema.RadarScan] = []
+    while len(out) < 2:
+        out += d.feed(conn.recv(4096))
+    assert [len(s.detections) for s in out] == [1, 0] and tx.sent == 2
+    tx.close(), conn.close(), srv.close()
