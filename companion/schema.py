@@ -108,6 +108,8 @@ class Estimate(_Message):
     detected: bool
     motion_model: Literal["p1", "cv"] = "p1"
     degenerate: bool = False  # all particle weights were zero; the predicted prior was published
+    #: motion-hypothesis probabilities after the update (companion.core.estimation.imm); None: one model
+    model_probabilities: dict[Literal["p1", "cv", "manoeuvre", "land"], NonNeg] | None = None
 
     @model_validator(mode="after")
     def _covariance(self) -> "Estimate":
@@ -118,6 +120,9 @@ class Estimate(_Message):
             for j in range(i):
                 if abs(P[i][j] - P[j][i]) > 1e-6 * (1.0 + abs(P[i][j])):
                     raise ValueError(f"covariance_enu is not symmetric at [{i}][{j}]")
+        mp = self.model_probabilities
+        if mp is not None and (not mp or abs(sum(mp.values()) - 1.0) > 1e-6):
+            raise ValueError(f"model_probabilities must sum to 1, got {sum(mp.values()) if mp else 'none'}")
         return self
 
 
@@ -387,12 +392,10 @@ def _refuse_constant(name: str) -> float:
 
 
 def format_errors(exc: ValidationError) -> str:
-    """'field.path: message' for each error, joined by '; '."""
-    parts = []
-    for e in exc.errors():
-        loc = ".".join(str(p) for p in e["loc"]) or "(message)"
-        parts.append(f"{loc}: {e['msg']}")
-    return "; ".join(parts)
+    """'field.path: message' for each error, joined by '; ' (`companion.strict`, the one formatter)."""
+    from companion.strict import format_validation_error
+
+    return format_validation_error(exc)
 
 
 # ---------------------------------------------------------------- keys

@@ -7,13 +7,12 @@ the web server beyond loopback requires a token (refused at load otherwise).
 from __future__ import annotations
 
 import ipaddress
-import tomllib
 from pathlib import Path
 from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
-from companion.instances import format_validation_error
+from companion.strict import format_validation_error, load_toml
 from companion.mission import ConfigError, MissionIn, load_mission
 
 Endpoint = Annotated[str, Field(min_length=1, max_length=200, pattern=r"^(tcp|udp|tls|quic|unixsock-stream)/.+$")]
@@ -27,6 +26,8 @@ class Strict(BaseModel):
 class ZenohIn(Strict):
     connect: Annotated[list[Endpoint], Field(min_length=1)]
     listen: list[Endpoint] = []
+    #: the team's certificates (`trackjam certs`): mTLS presenting the "console" identity; endpoints must be tls/...
+    tls_dir: str | None = None
 
 
 class HttpIn(Strict):
@@ -80,6 +81,15 @@ class GcsConfigIn(Strict):
     zenoh: ZenohIn
     http: HttpIn = HttpIn()
     token: Annotated[str, Field(min_length=16, max_length=200)] | None = None
+    #: where the console writes the token it makes at start when `token` is not set (default: next to this
+    #: file, `<name>.token`, owner-only); `gcs status|cmd|emergency` read it to go through the running console
+    token_file: str | None = None
+    #: serve without a token (loopback only): any local process may command the team
+    no_token: bool = False
+    #: host names (host:port) the page may be reached by besides the bind address (DNS-rebinding check)
+    allowed_hosts: list[Annotated[str, Field(pattern=r"^[A-Za-z0-9.\-\[\]:]+:[0-9]{1,5}$")]] = []
+    #: the feed is a recording (`trackjam replay`): the page is badged REPLAY and offers no commands
+    replay: bool = False
     #: the mission (or scenario) file: area/geofence, obstacles, goal, R, Δt for the map; optional
     mission_file: str | None = None
     emergency: list[VehicleLinkIn] = []
@@ -94,8 +104,8 @@ class GcsConfigIn(Strict):
 
     @model_validator(mode="after")
     def _checks(self) -> "GcsConfigIn":
-        if not self.http.loopback and self.token is None:
-            raise ValueError(f"http.bind {self.http.bind} is beyond loopback: a token is required")
+        if not self.http.loopback and self.no_token:
+            raise ValueError(f"no_token: http.bind {self.http.bind} is beyond loopback: a token is required")
         if self.lost_after_s <= self.stale_after_s:
             raise ValueError("lost_after_s must exceed stale_after_s")
         ids = [v.agent_id for v in self.emergency]
@@ -111,6 +121,11 @@ class GcsConfig:
         self.cfg, self.mission, self.signing_key, self.path = cfg, mission, signing_key, path
 
     @property
+    def token_path(self) -> Path:
+        return _resolve(self.path, self.cfg.token_file) if self.cfg.token_file else \
+            self.path.parent / f"{self.path.stem}.token"
+
+    @property
     def team(self) -> list[int]:
         return sorted(set(self.cfg.agents) | {v.agent_id for v in self.cfg.emergency})
 
@@ -118,10 +133,15 @@ class GcsConfig:
     def zenoh_encrypted(self) -> bool:
         return all(e.startswith(("tls/", "quic/")) for e in self.cfg.zenoh.connect + self.cfg.zenoh.listen)
 
+    @property
+    def tls_dir(self) -> str | None:
+        return None if not self.cfg.zenoh.tls_dir else str(_resolve(self.path, self.cfg.zenoh.tls_dir))
+
     def links(self) -> dict[str, object]:
         """What the page shows about link security: reflects the configuration."""
         return {"zenoh_encrypted": self.zenoh_encrypted, "mavlink_signed": self.signing_key is not None,
-                "token": self.cfg.token is not None, "http_bind": self.cfg.http.bind}
+                "token": self.cfg.token is not None or not self.cfg.no_token,  # given, or made at start
+                "http_bind": self.cfg.http.bind}
 
 
 def _resolve(base: Path, p: str) -> Path:
@@ -130,25 +150,20 @@ def _resolve(base: Path, p: str) -> Path:
 
 
 def read_signing_key(path: Path) -> bytes:
-    """A 32-byte MAVLink signing key: a file of 64 hex digits, or of 32 raw bytes (as the companion reads it)."""
+    """The emergency links' MAVLink signing key (`companion.signing`, the companion's and bridge's reader)."""
+    from companion.signing import SigningKeyError, load_signing_key
+
     try:
-        raw = path.read_bytes().strip()
-    except OSError as exc:
-        raise ConfigError(f"signing_key_file {path}: cannot read: {exc.strerror}") from None
-    try:
-        key = bytes.fromhex(raw.decode()) if len(raw) == 64 else raw
-    except (UnicodeDecodeError, ValueError):
-        raise ConfigError(f"signing_key_file {path}: 64 hex digits expected") from None
-    if len(key) != 32:
-        raise ConfigError(f"signing_key_file {path}: key must be 32 bytes, got {len(key)}")
-    return key
+        return load_signing_key(path)
+    except SigningKeyError as exc:
+        raise ConfigError(f"signing_key_file: {exc}") from None
 
 
 def parse(data: dict[str, object], path: Path) -> GcsConfig:
     try:
         cfg = GcsConfigIn.model_validate(data)
     except ValidationError as exc:
-        raise ConfigError(f"{path}: {format_validation_error(exc)}") from None
+        raise ConfigError(f"{path}: {format_validation_error(exc, GcsConfigIn)}") from None
     mission = load_mission(_resolve(path, cfg.mission_file)) if cfg.mission_file else None
     if mission is not None and mission.mission != cfg.mission:
         raise ConfigError(f"{path}: mission {cfg.mission!r} differs from {mission.mission!r} in mission_file")
@@ -158,14 +173,7 @@ def parse(data: dict[str, object], path: Path) -> GcsConfig:
 
 def load(path: str | Path) -> GcsConfig:
     p = Path(path)
-    try:
-        with p.open("rb") as f:
-            raw = tomllib.load(f)
-    except OSError as exc:
-        raise ConfigError(f"{p}: cannot read: {exc.strerror}") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{p}: not valid TOML: {exc}") from None
-    return parse(raw, p)
+    return parse(load_toml(p), p)
 
 
 Action = Literal["land", "return"]

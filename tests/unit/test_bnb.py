@@ -8,8 +8,8 @@ import pytest
 
 from companion.bench.instances import make_scenario, sequential_round
 from companion.core.geometry import Cuboid
-from companion.core.planning.backends.bnb import branch_and_bound, p3_disjunctive
-from companion.core.planning.p3 import Weights, solve_p3
+from companion.core.planning.backends.bnb import branch_and_bound
+from companion.core.planning.p3 import Weights, p3_disjunctive, solve_p3
 
 HAVE_GUROBI = importlib.util.find_spec("gurobipy") is not None
 
@@ -38,8 +38,11 @@ VARIED = [
 @pytest.mark.parametrize("seed,n,T,family,obstacles,w3", VARIED)
 def test_bnb_matches_scip(seed: int, n: int, T: int, family: str, obstacles: int, w3: float) -> None:
     for problem, result in _round(seed, n, T, family, obstacles, w3):
-        assert result.status == "optimal", result.message
         ref = solve_p3(problem, backend="scip")
+        if result.status == "recovery":  # a peer's plan inside d_min of the fixed first step: no plan keeps it
+            assert ref.status == "infeasible"
+            continue
+        assert result.status == "optimal", result.message
         assert ref.status == "optimal"
         assert _rel(result.objective, ref.objective) < 1e-6
         # The claimed objective is what the plan scores by the geometry (independent count).
@@ -64,6 +67,8 @@ def test_bnb_matches_scip_long_horizon(seed: int, obstacles: int, w3: float) -> 
 def test_bnb_matches_gurobi(seed: int, n: int, T: int, family: str, obstacles: int, w3: float) -> None:
     compared = 0
     for problem, result in _round(seed, n, T, family, obstacles, w3):
+        if result.status == "recovery":
+            continue
         ref = solve_p3(problem, backend="gurobi")
         if ref.status == "error" and "size-limited" in ref.message:
             continue  # over the pip licence
@@ -98,13 +103,14 @@ def test_unavoidable_obstacle_is_infeasible() -> None:
     box = Cuboid(tuple((p1 - 2.0).tolist()), tuple((p1 + 2.0).tolist()))
     problem = sc.p3(0, {})
     problem = type(problem)(**{**problem.__dict__, "obstacles": [box]})
-    assert solve_p3(problem, backend="bnb").status == "infeasible"
+    res = solve_p3(problem, backend="bnb")
+    assert res.status == "recovery" and res.usable  # the drone's solver plans the least violation, and says so
     assert solve_p3(problem, backend="scip").status == "infeasible"
 
 
 def test_position_maps_match_rollout(rng: np.random.Generator) -> None:
     from companion.core.models import PointMassModel
-    from companion.core.planning.backends.bnb import position_maps
+    from companion.core.planning.condensed import position_maps
 
     model = PointMassModel(0.5, 0.3, 2.0)
     s0, U = rng.normal(size=6), rng.normal(size=(7, 3))
@@ -133,7 +139,7 @@ def test_open_node_limit_stops_like_a_deadline(monkeypatch: pytest.MonkeyPatch) 
     rounds = _round(41, 7, 5, "clustered", 2, 0.001)
     problem, exact = max(rounds, key=lambda pr: pr[1].extra["qps"])
     monkeypatch.setattr(bnb, "MAX_OPEN_NODES", 3)
-    res = bnb.branch_and_bound(bnb.p3_disjunctive(problem), probe_after=None)
+    res = bnb.branch_and_bound(p3_disjunctive(problem), probe_after=None)
     assert res.U is not None and res.status in ("time_limit", "optimal")
     assert res.objective >= exact.objective - 1e-6 * max(1.0, abs(exact.objective))
 
@@ -183,6 +189,8 @@ def test_warm_start_keeps_the_optimum(seed: int, n: int, T: int, family: str, ob
 
     rng = np.random.default_rng(seed)
     for problem, cold in _round(seed, n, T, family, obstacles, w3):
+        if cold.status == "recovery":
+            continue
         dq = p3_disjunctive(problem)
         start = _incumbent_from_hint(dq, cold.controls)
         assert start is not None and _rel(start[0], cold.objective) < 1e-9  # the optimum itself is a valid incumbent

@@ -89,8 +89,9 @@ BASE = {"mission": "demo", "zenoh": {"connect": ["tcp/127.0.0.1:7447"]}}
 
 def test_binding_beyond_loopback_needs_a_token(tmp_path):
     p = tmp_path / "gcs.toml"
-    with pytest.raises(ConfigError, match="token is required"):
-        gcs_config.parse(BASE | {"http": {"bind": "0.0.0.0:8080"}}, p)
+    with pytest.raises(ConfigError, match="no_token.*token is required"):
+        gcs_config.parse(BASE | {"http": {"bind": "0.0.0.0:8080"}, "no_token": True}, p)
+    assert gcs_config.parse(BASE | {"http": {"bind": "0.0.0.0:8080"}}, p).token_path == tmp_path / "gcs.token"
     c = gcs_config.parse(BASE | {"http": {"bind": "0.0.0.0:8080"}, "token": "x" * 20}, p)
     assert c.links()["token"] is True
     assert gcs_config.parse(BASE, p).cfg.http.bind == "127.0.0.1:8080"
@@ -115,11 +116,12 @@ def test_signing_key_file_and_link_flags(tmp_path):
     c = gcs_config.parse(BASE | {"signing_key_file": str(key), "zenoh": {"connect": ["tls/10.0.0.2:7447"]},
                                  "emergency": [{"agent_id": 2, "url": "udpin:127.0.0.1:14550"}]}, tmp_path / "g.toml")
     assert c.signing_key == bytes([0xAB]) * 32
-    assert c.links() | {"http_bind": None} == {"zenoh_encrypted": True, "mavlink_signed": True, "token": False,
-                                                "http_bind": None}
+    assert c.links() | {"http_bind": None} == {"zenoh_encrypted": True, "mavlink_signed": True, "token": True,
+                                                "http_bind": None}  # no token given: the console makes one
+    assert gcs_config.parse(BASE | {"no_token": True}, tmp_path / "g.toml").links()["token"] is False
     assert c.team == [2]
     key.write_text("short")
-    with pytest.raises(ConfigError, match="32 bytes"):
+    with pytest.raises(ConfigError, match="signing_key_file.*32 bytes \\(raw\\) or 64 hex digits"):
         gcs_config.parse(BASE | {"signing_key_file": str(key)}, tmp_path / "g.toml")
 
 
@@ -188,10 +190,18 @@ def test_sitl_console_config_points_at_every_endpoint_of_the_run(tmp_path):
     sc.write_text(text)
     plan = prepare(sc, tmp_path / "run")
     c = gcs_config.load(write_console_config(plan))
-    assert c.cfg.zenoh.connect == [f"tcp/127.0.0.1:{18400 + i}" for i in range(4)]
+    assert c.cfg.zenoh.connect == [f"tls/127.0.0.1:{18400 + i}" for i in range(4)]  # a run is secure by default
+    assert c.signing_key is not None  # and its emergency links sign with the run's key
     assert c.cfg.zenoh.listen == [] and c.cfg.http.bind == "127.0.0.1:18590"
     assert [(v.agent_id, v.url, v.sysid) for v in c.cfg.emergency] == [(i, "udpin:127.0.0.1:25400", i) for i in (1, 2, 3)]
     assert c.mission is not None and c.mission.mission == "demo" and c.team == [1, 2, 3]
+    # a token per run, in an owner-only file, carried by the address the harness prints
+    from sim_bridge.sitl.console import console_url, pace_for_people
+
+    assert c.cfg.token and (plan.out_dir / "gcs.toml").stat().st_mode & 0o077 == 0
+    assert console_url(plan.out_dir / "gcs.toml") == f"http://127.0.0.1:18590/#token={c.cfg.token}"
+    pace_for_people(plan, 2.5)
+    assert "max_speedup = 2.5" in plan.bridge_file.read_text()
 
 
 def test_sitl_console_config_in_the_many_hosts_layout_reaches_the_namespaces(tmp_path):
@@ -205,7 +215,20 @@ def test_sitl_console_config_in_the_many_hosts_layout_reaches_the_namespaces(tmp
         "warmup_s = 6.0", 'warmup_s = 6.0\nzenoh_port_base = 18400\ngcs_port = 25400\nnetns = true\nnetns_subnet = "10.77.9"')
     sc = tmp_path / "s.toml"
     sc.write_text(text)
-    c = gcs_config.load(write_console_config(prepare(sc, tmp_path / "run")))  # writes files; no namespace is made
+    c = gcs_config.load(write_console_config(prepare(sc, tmp_path / "run", insecure=True)))  # no namespace is made
     assert c.cfg.zenoh.connect == ["tcp/10.77.9.1:18400"] + [f"tcp/10.77.9.{10 + i}:{18400 + i}" for i in (1, 2, 3)]
     assert {v.url for v in c.cfg.emergency} == {"udpin:10.77.9.1:25400"}
     assert c.cfg.http.bind == "127.0.0.1:8080"
+
+
+def test_the_console_is_held_for_review_until_stopped():
+    import io
+    import threading
+
+    from sim_bridge.sitl.console import hold_console
+
+    stop, out = threading.Event(), io.StringIO()
+    threading.Timer(0.2, stop.set).start()
+    hold_console("http://127.0.0.1:8080/#token=t", out, lambda: True, stop)
+    assert "stays up for review at http://127.0.0.1:8080/#token=t  (Ctrl-C to end)" in out.getvalue()
+    hold_console("u", None, lambda: False)  # the console exited: no wait
