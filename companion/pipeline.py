@@ -18,7 +18,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from companion.core.estimation.fusion import fuse_chain
-from companion.core.estimation.particle_filter import (FilterResult, GaussianResetFilter, eap, log_likelihood,
+from companion.core.estimation.particle_filter import (Covered, FilterResult, GaussianResetFilter, eap, log_likelihood,
                                                         normalise, sample_gaussian)
 from companion.core.estimation.prediction import predict_trajectory
 from companion.core.geometry import Cuboid
@@ -94,19 +94,21 @@ def regularise_cov(cov: Array) -> Array:
 def local_estimate(
     filt: GaussianResetFilter, prior_mean: Array, prior_cov: Array, predicted_control: Array,
     measurement: Array | None, agent_pos: Array, rng: np.random.Generator,
+    Sigma: Array | None = None, covered: Covered | None = None,
 ) -> FilterResult:
-    """Step 3: the particle filter from the last fused Gaussian."""
-    return filt.step(prior_mean, prior_cov, predicted_control, measurement, agent_pos, rng)
+    """Step 3: the particle filter from the last fused Gaussian (a field radar: its return's Σ, the volume it covered)."""
+    return filt.step(prior_mean, prior_cov, predicted_control, measurement, agent_pos, rng, Sigma, covered)
 
 
 def initial_estimate(
     filt: GaussianResetFilter, prior_mean: Array, prior_cov: Array, measurement: Array | None, agent_pos: Array,
-    rng: np.random.Generator,
+    rng: np.random.Generator, Sigma: Array | None = None, covered: Covered | None = None,
 ) -> FilterResult:
     """Step 3 at the first tracking step: the prior N(μ0, P0) already holds for x at this time (the mission's
     `start_s`), so the filter weights samples of it without a transition (eq. particle_filter, update only)."""
     particles = sample_gaussian(prior_mean, prior_cov, filt.n_particles, rng)
-    w, degenerate = normalise(log_likelihood(particles, measurement, agent_pos, filt.radius, filt.Sigma))
+    w, degenerate = normalise(log_likelihood(particles, measurement, agent_pos, filt.radius,
+                                             filt.Sigma if Sigma is None else Sigma, covered))
     mean, cov = eap(particles, w)
     return FilterResult(mean, cov, particles, degenerate, float(1.0 / np.sum(w**2)), measurement is not None)
 

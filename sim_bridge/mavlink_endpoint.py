@@ -445,7 +445,8 @@ class MavlinkEndpoint:
         return M.MAVLink_local_position_ned_message(self._boot_ms(now), *map(float, p), *map(float, vel))
 
     def attitude(self, now: float) -> Any:
-        return M.MAVLink_attitude_message(self._boot_ms(now), 0.0, 0.0, _wrap(self.vehicle.yaw_rad), 0.0, 0.0, 0.0)
+        v = self.vehicle
+        return M.MAVLink_attitude_message(self._boot_ms(now), v.roll_rad, v.pitch_rad, _wrap(v.yaw_rad), 0.0, 0.0, 0.0)
 
     def extended_sys_state(self, now: float) -> Any:
         return M.MAVLink_extended_sys_state_message(M.MAV_VTOL_STATE_UNDEFINED, int(self.vehicle.landed))

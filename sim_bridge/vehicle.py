@@ -192,6 +192,9 @@ class Vehicle:
     position_ned: Array = field(default_factory=lambda: np.zeros(3))
     velocity_ned: Array = field(default_factory=lambda: np.zeros(3))
     yaw_rad: float = 0.0
+    #: tilt of a multirotor that accelerates (thrust along a − g): what ATTITUDE reports and the field radar sees
+    roll_rad: float = 0.0
+    pitch_rad: float = 0.0
     armed: bool = False
     mode: Mode = Mode.HOLD
     landed: Landed = Landed.ON_GROUND
@@ -398,7 +401,9 @@ class Vehicle:
         a = math.sqrt(dv[0] * dv[0] + dv[1] * dv[1] + dv[2] * dv[2]) / dt
         if a > cfg.a_max_m_s2:
             dv *= cfg.a_max_m_s2 / a
+        v_old = self.velocity_ned
         self.velocity_ned = _clip_velocity(self.velocity_ned + dv, cfg)
+        self._tilt((self.velocity_ned - v_old) / dt)
         if not self.flying:
             if self.velocity_ned[2] < -0.05:  # climbing away from the ground
                 self.landed = Landed.IN_AIR if self.mode is not Mode.TAKEOFF else Landed.TAKEOFF
@@ -410,6 +415,15 @@ class Vehicle:
             self.yaw_rad = math.atan2(ve, vn)
         self._ground_contact(t)
         self._mode_progress(t)
+
+    def _tilt(self, accel_ned: np.ndarray) -> None:
+        """Roll and pitch that point a multirotor's thrust along (a − g) at its yaw (no attitude rate limit)."""
+        c, s_ = math.cos(self.yaw_rad), math.sin(self.yaw_rad)
+        a_fwd = c * accel_ned[0] + s_ * accel_ned[1]
+        a_right = -s_ * accel_ned[0] + c * accel_ned[1]
+        lift = max(G - accel_ned[2], 1.0)
+        self.pitch_rad = -math.atan2(a_fwd, lift)
+        self.roll_rad = math.atan2(a_right * math.cos(self.pitch_rad), lift)
 
     def _ground_contact(self, t: float) -> None:
         if self.position_ned[2] < 0.0 or not self.flying or self.velocity_ned[2] < 0.0:

@@ -1,7 +1,8 @@
-"""From a field radar's scans to what one filter step takes (sans-I/O: scans, poses and `now` in, a verdict out).
+"""From a field radar's scans to what one filter step takes (sans-I/O: scans with their poses in, a verdict out).
 
-Per step the companion holds the scans that arrived since the last one. The newest scan whose measurement
-time lies in (t − max_age, t + tolerance] decides:
+Per step the companion holds the scans that arrived since the last one, each with the vehicle's pose at
+its measurement time (the shell looks it up in the autopilot's pose history). The newest scan whose
+measurement time lies in (t − max_age, t + tolerance] decides:
 
 * a scan with returns: the return nearest (Mahalanobis, in the world frame) to the prior's predicted
   position is the measurement; the others are counted as clutter. It becomes the paper's y with its own Σ
@@ -10,8 +11,8 @@ time lies in (t − max_age, t + tolerance] decides:
 * no scan in the window (radar silent, late, or its clock off): no information at all — the filter keeps
   its predicted prior instead of reading silence as "not there" (which would push the estimate away).
 
-:func:`log_likelihood` is the measurement update that goes with it (eq. particle_filter's g with a
-per-return Σ and a covered volume in place of the whole sphere of radius R).
+:func:`filter_inputs` turns the verdict into the particle filter's (y, Σ, covered) (eq. particle_filter's g
+with a per-return Σ and the scanned volume in place of the whole sphere of radius R).
 """
 from __future__ import annotations
 
@@ -23,8 +24,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from companion import schema
-from companion.core import radar
-from companion.sensing.transform import Mounting, Pose, PoseHistory, WorldReturn, in_scan_volume, world_return
+from companion.core.estimation.particle_filter import Covered
+from companion.sensing.transform import Mounting, Pose, WorldReturn, in_scan_volume, world_return
 
 Array = NDArray[np.float64]
 
@@ -43,29 +44,33 @@ class StepRadar:
 
 @dataclass
 class FieldRadarState:
-    """Scans received and not yet used; counters of what was refused and why."""
+    """Scans received (with the pose at their time) and not yet used; counters of what was refused and why."""
 
-    pending: list[schema.RadarScan] = field(default_factory=list)
+    pending: list[tuple[schema.RadarScan, Pose | None]] = field(default_factory=list)
     refused: dict[str, int] = field(default_factory=dict)
 
     def refuse(self, reason: str) -> None:
         self.refused[reason] = self.refused.get(reason, 0) + 1
 
 
+def has_scan_for(state: FieldRadarState, step_time: float, tolerance_s: float = 0.05) -> bool:
+    """A scan measured at or after the step start is in (lock-step waits for it, as for the simulated radar)."""
+    return any(s.time_pertaining >= step_time - tolerance_s for s, _ in state.pending)
+
+
 def select(
-    state: FieldRadarState, poses: PoseHistory, mounting: Mounting, step_time: float, agent_enu: Array,
+    state: FieldRadarState, mounting: Mounting, step_time: float, agent_enu: Array,
     prior_mean: Array, prior_cov: Array, max_age_s: float, tolerance_s: float = 0.05,
 ) -> StepRadar:
     """The step's radar verdict from the pending scans; the pending list is emptied."""
     scans, state.pending = state.pending, []
-    usable = [s for s in scans if step_time - max_age_s < s.time_pertaining <= step_time + tolerance_s]
-    for s in scans:
-        if s not in usable:
+    usable = [(s, p) for s, p in scans if step_time - max_age_s < s.time_pertaining <= step_time + tolerance_s]
+    for s, _ in scans:
+        if not step_time - max_age_s < s.time_pertaining <= step_time + tolerance_s:
             state.refuse("scan outside the step window" if s.time_pertaining <= step_time else "scan from the future")
     if not usable:
         return StepRadar("none", reason="no scan in the step window")
-    scan = max(usable, key=lambda s: s.time_pertaining)
-    pose = poses.at(scan.time_pertaining)
+    scan, pose = max(usable, key=lambda sp: sp[0].time_pertaining)
     if pose is None:
         state.refuse("no vehicle pose at the scan time")
         return StepRadar("none", reason="no vehicle pose at the scan time")
@@ -89,38 +94,27 @@ def select(
     return StepRadar("detected", ret=best[1], scan=scan, pose=pose, clutter=len(scan.detections) - 1)
 
 
-def log_likelihood(
-    particles: Array, verdict: StepRadar, agent_enu: Array, radius: float, mounting: Mounting,
-) -> Array:
-    """log g(y | x, s) per particle for a field radar's verdict; -inf where the likelihood is zero.
-
-    detected: N(y; h(x, s), Σ_return) inside the jamming/sensing sphere R, 0 outside;
-    empty scan: 0 where the particle is inside both R and the covered volume, 1 elsewhere;
-    no scan: 1 everywhere (the prior is kept).
-    """
-    pos = np.asarray(particles, float)[:, 0:3]
-    inside = radar.detected(pos, agent_enu, radius)
-    if verdict.kind == "none":
-        return np.zeros(len(pos))
+def filter_inputs(verdict: StepRadar, mounting: Mounting) -> tuple[Array | None, Array | None, Covered | None]:
+    """(y, Σ, covered) for the particle filter: a return with its own Σ; an empty scan's miss only inside
+    the volume it covered; no scan: a miss nowhere (the predicted prior is kept)."""
+    if verdict.kind == "detected":
+        assert verdict.ret is not None
+        return verdict.ret.measurement, verdict.ret.Sigma, None
     if verdict.kind == "empty":
         assert verdict.scan is not None and verdict.pose is not None
-        v = verdict.scan.volume
-        covered = in_scan_volume(pos, verdict.pose, mounting, v.max_range_m, (v.azimuth_min_rad, v.azimuth_max_rad),
-                                 (v.elevation_min_rad, v.elevation_max_rad))
-        return np.where(inside & covered, -np.inf, 0.0)
-    assert verdict.ret is not None
-    res = radar.residual(verdict.ret.measurement, radar.measure(pos, agent_enu))
-    Sigma = verdict.ret.Sigma
-    Sinv = np.linalg.inv(Sigma)
-    mahal = np.einsum("ni,ij,nj->n", res, Sinv, res)
-    _sign, logdet = np.linalg.slogdet(2.0 * np.pi * Sigma)
-    return np.where(inside, -0.5 * (mahal + logdet), -np.inf)
+        v, pose = verdict.scan.volume, verdict.pose
+
+        def covered(points: Array) -> NDArray[np.bool_]:
+            return in_scan_volume(points, pose, mounting, v.max_range_m, (v.azimuth_min_rad, v.azimuth_max_rad),
+                                  (v.elevation_min_rad, v.elevation_max_rad))
+        return None, None, covered
+    return None, None, lambda points: np.zeros(len(points), dtype=bool)
 
 
-def accept(state: FieldRadarState, scans: Iterable[schema.RadarScan]) -> None:
-    """Queue decoded scans for the next step (bounded: a flooding driver cannot grow memory)."""
-    for s in scans:
+def accept(state: FieldRadarState, scans: Iterable[tuple[schema.RadarScan, Pose | None]]) -> None:
+    """Queue decoded scans with their poses for the next step (bounded: a flooding driver cannot grow memory)."""
+    for sp in scans:
         if len(state.pending) >= 256:
             state.refuse("too many scans pending")
             continue
-        state.pending.append(s)
+        state.pending.append(sp)

@@ -9,6 +9,7 @@ from scipy.spatial.transform import Rotation
 
 from companion import schema
 from companion.core import radar
+from companion.core.estimation.particle_filter import log_likelihood
 from companion.sensing import field_radar, sapient
 from companion.sensing.transform import (
     C_ENU_NED, Mounting, Pose, PoseHistory, measurement_jacobian, position_jacobian, target_position_enu, world_return,
@@ -113,36 +114,39 @@ def _scan(t: float, dets: list[tuple[float, float, float]], **vol: float) -> sch
                                                sigma_azimuth_rad=0.06, sigma_elevation_rad=0.06) for r, a, e in dets))
 
 
-def _history(pose: Pose) -> PoseHistory:
-    h = PoseHistory()
-    for dt in (-1.0, -0.5, 0.0, 0.5):
-        h.add(Pose(pose.time_s + dt, pose.position_enu_m, pose.roll_rad, pose.pitch_rad, pose.yaw_rad))
-    return h
+SIGMA = np.diag([0.5, 0.06, 0.06])
+
+
+def _ll(particles: np.ndarray, v: field_radar.StepRadar, mount: Mounting) -> np.ndarray:
+    y, Sigma, covered = field_radar.filter_inputs(v, mount)
+    return log_likelihood(particles, y, POSE.position_enu_m, 20.0, SIGMA if Sigma is None else Sigma, covered)
 
 
 def test_an_empty_scan_is_negative_information_only_inside_the_volume_it_covered() -> None:
     st = field_radar.FieldRadarState()
-    field_radar.accept(st, [_scan(10.0, [])])
+    field_radar.accept(st, [(_scan(10.0, []), POSE)])
     mount = Mounting()
-    v = field_radar.select(st, _history(POSE), mount, 10.0, POSE.position_enu_m, np.r_[POSE.position_enu_m, 0, 0, 0],
+    assert field_radar.has_scan_for(st, 10.0) and not field_radar.has_scan_for(st, 10.5)
+    v = field_radar.select(st, mount, 10.0, POSE.position_enu_m, np.r_[POSE.position_enu_m, 0, 0, 0],
                            np.eye(6), max_age_s=1.0)
     assert v.kind == "empty"
     fwd_ned = Rotation.from_euler("ZYX", [POSE.yaw_rad, POSE.pitch_rad, POSE.roll_rad]).apply([10.0, 0, 0])
     fwd = POSE.position_enu_m + C_ENU_NED @ fwd_ned
     behind = POSE.position_enu_m - C_ENU_NED @ fwd_ned
     far = POSE.position_enu_m + np.array([0.0, 0.0, 40.0])
-    ll = field_radar.log_likelihood(np.array([np.r_[fwd, 0, 0, 0], np.r_[behind, 0, 0, 0], np.r_[far, 0, 0, 0]]), v,
-                                    POSE.position_enu_m, 20.0, mount)
+    ll = _ll(np.array([np.r_[fwd, 0, 0, 0], np.r_[behind, 0, 0, 0], np.r_[far, 0, 0, 0]]), v, mount)
     assert ll[0] == -np.inf and ll[1] == 0.0 and ll[2] == 0.0
 
 
 def test_no_scan_in_the_window_keeps_the_prior_and_counts_the_stale_one() -> None:
     st = field_radar.FieldRadarState()
-    field_radar.accept(st, [_scan(7.0, [(10.0, 0.1, 0.0)])])
-    v = field_radar.select(st, _history(POSE), Mounting(), 10.0, POSE.position_enu_m, np.zeros(6), np.eye(6), 1.0)
+    field_radar.accept(st, [(_scan(7.0, [(10.0, 0.1, 0.0)]), POSE)])
+    v = field_radar.select(st, Mounting(), 10.0, POSE.position_enu_m, np.zeros(6), np.eye(6), 1.0)
     assert v.kind == "none" and st.refused == {"scan outside the step window": 1}
-    ll = field_radar.log_likelihood(np.zeros((5, 6)), v, POSE.position_enu_m, 20.0, Mounting())
-    assert np.all(ll == 0.0)
+    near = np.tile(np.r_[POSE.position_enu_m + 1.0, 0, 0, 0], (5, 1))  # inside R: a paper miss would zero them
+    assert np.all(_ll(near, v, Mounting()) == 0.0)
+    paper = log_likelihood(near, None, POSE.position_enu_m, 20.0, SIGMA)
+    assert np.all(paper == -np.inf)
 
 
 def test_the_return_nearest_the_prior_is_the_measurement_the_rest_is_clutter() -> None:
@@ -151,9 +155,8 @@ def test_the_return_nearest_the_prior_is_the_measurement_the_rest_is_clutter() -
     y_true = _independent_sensor_return(target, POSE, mount)
     clutter = _independent_sensor_return(POSE.position_enu_m + np.array([-9.0, 3.0, -4.0]), POSE, mount)
     st = field_radar.FieldRadarState()
-    field_radar.accept(st, [_scan(9.8, [tuple(clutter), tuple(y_true)], a0=-3.1, a1=3.1)])
-    v = field_radar.select(st, _history(POSE), mount, 10.0, POSE.position_enu_m, np.r_[target, 0, 0, 0],
-                           np.eye(6) * 4.0, 1.0)
+    field_radar.accept(st, [(_scan(9.8, [tuple(clutter), tuple(y_true)], a0=-3.1, a1=3.1), POSE)])
+    v = field_radar.select(st, mount, 10.0, POSE.position_enu_m, np.r_[target, 0, 0, 0], np.eye(6) * 4.0, 1.0)
     assert v.kind == "detected" and v.clutter == 1 and v.ret is not None
     np.testing.assert_allclose(v.ret.target_enu_m, target, atol=1e-9)
 

@@ -20,6 +20,7 @@ with uniform weights and says so (`degenerate`).
 """
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -93,14 +94,22 @@ def measurement_mahalanobis(particles: Array, measurement: Array, agent_pos: Arr
     return np.einsum("ni,ij,nj->n", res, np.linalg.inv(Sigma), res)
 
 
+Covered = Callable[[Array], NDArray[np.bool_]]
+
+
 def log_likelihood(
-    particles: Array, measurement: Array | None, agent_pos: Array, radius: float, Sigma: Array
+    particles: Array, measurement: Array | None, agent_pos: Array, radius: float, Sigma: Array,
+    covered: Covered | None = None,
 ) -> Array:
-    """log g(y | x, s) per particle; -inf where the likelihood is zero."""
+    """log g(y | x, s) per particle; -inf where the likelihood is zero.
+
+    `covered(positions)`: where a miss is information (a field radar's scanned volume; nowhere when no
+    scan covered the step); None: the whole sensing sphere, as in the paper.
+    """
     pos = particles[:, 0:3]
     inside = radar.detected(pos, agent_pos, radius)
     if measurement is None:
-        return np.where(inside, -np.inf, 0.0)
+        return np.where(inside & covered(pos) if covered is not None else inside, -np.inf, 0.0)
     mahal = measurement_mahalanobis(particles, measurement, agent_pos, Sigma)
     ll = -0.5 * mahal - 0.5 * np.log(np.linalg.det(2.0 * np.pi * Sigma))
     return np.where(inside, ll, -np.inf)
@@ -157,6 +166,7 @@ class MixtureUpdate:
 def mixture_update(
     predicted: list[Array], prior_probabilities: Array, measurement: Array | None, agent_pos: Array,
     radius: float, Sigma: Array, rng: np.random.Generator, reseed: Reseed | None = None,
+    covered: Covered | None = None,
 ) -> MixtureUpdate:
     """Measurement update (eq. update) of the predictive Σ_m c_m p_m(x), each p_m a particle set.
 
@@ -169,7 +179,7 @@ def mixture_update(
     has Σ c_m Λ_m ≈ 0, so β ≈ 1 and the posterior follows the return.
     """
     c = np.asarray(prior_probabilities, float)
-    lls = [log_likelihood(x, measurement, agent_pos, radius, Sigma) for x in predicted]
+    lls = [log_likelihood(x, measurement, agent_pos, radius, Sigma, covered) for x in predicted]
     log_ev = np.array([_logsumexp(ll) - np.log(ll.shape[0]) for ll in lls])
     with np.errstate(divide="ignore"):
         log_c = np.log(c)
@@ -264,16 +274,17 @@ def filter_step(
     Sigma: Array,
     rng: np.random.Generator,
     reseed: Reseed | None = None,
+    covered: Covered | None = None,
 ) -> FilterResult:
     """Predict, weight, estimate, resample: one step of the bootstrap filter (re-seeding a far return)."""
     predicted = predict(particles, model, control, Q, rng)
     if reseed is None:  # the paper's bootstrap filter, exactly
-        weights, degenerate = normalise(log_likelihood(predicted, measurement, agent_pos, radius, Sigma))
+        weights, degenerate = normalise(log_likelihood(predicted, measurement, agent_pos, radius, Sigma, covered))
         mean, cov = eap(predicted, weights)
         ess = float(1.0 / np.sum(weights**2))
         resampled = predicted[systematic_resample(weights, rng)]
         return FilterResult(mean, cov, resampled, degenerate, ess, measurement is not None)
-    up = mixture_update([predicted], np.ones(1), measurement, agent_pos, radius, Sigma, rng, reseed)
+    up = mixture_update([predicted], np.ones(1), measurement, agent_pos, radius, Sigma, rng, reseed, covered)
     mean, cov = eap(up.particles, up.weights)
     ess = float(1.0 / np.sum(up.weights**2))
     resampled = up.particles[systematic_resample(up.weights, rng, particles.shape[0])]
@@ -304,9 +315,12 @@ class GaussianResetFilter:
         measurement: Array | None,
         agent_pos: Array,
         rng: np.random.Generator,
+        Sigma: Array | None = None,
+        covered: Covered | None = None,
     ) -> FilterResult:
+        """`Sigma`: this return's own noise (a field radar's, carried into the world frame); default the mission's."""
         particles = sample_gaussian(prior_mean, prior_cov, self.n_particles, rng)
         return filter_step(
-            particles, self.model, control, self.Q, measurement, agent_pos, self.radius, self.Sigma, rng,
-            self.reseed,
+            particles, self.model, control, self.Q, measurement, agent_pos, self.radius,
+            self.Sigma if Sigma is None else Sigma, rng, self.reseed, covered,
         )
