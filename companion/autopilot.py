@@ -26,6 +26,7 @@ from numpy.typing import NDArray
 
 from companion.frames import GeodeticOrigin, enu_to_ned, ned_to_enu
 from companion.mavlink_url import parse_mavlink_url
+from companion.sensing.transform import Pose, PoseHistory
 
 Array = NDArray[np.float64]
 log = logging.getLogger(__name__)
@@ -77,6 +78,8 @@ class AutopilotState:
     signed: bool = False
     #: what the heartbeat's autopilot field says ("px4" or "ardupilot"), whatever the configured flavour
     reported_flavour: str | None = None
+    #: ATTITUDE: roll, pitch, yaw of the body (FRD) relative to NED (rad)
+    attitude_rpy_rad: tuple[float, float, float] | None = None
 
     @property
     def state_enu(self) -> Array | None:
@@ -128,6 +131,11 @@ class AutopilotLink:
         self._thread: threading.Thread | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
         self._pending: dict[int, asyncio.Future[CommandResult]] = {}
+        #: the vehicle's recent poses (position with each ATTITUDE), kept on the event loop: a field radar's
+        #: scan is put in the mission frame with the pose of its measurement time
+        self.poses = PoseHistory()
+        self._boot_offset_s: float | None = None  # mission clock − autopilot boot clock (SYSTEM_TIME)
+        self._position_boot_s: float | None = None
         #: the autopilot's LOCAL_POSITION_NED origin in the mission frame, for position setpoints (None: none sent)
         self.local_origin_enu_m: Array | None = None
 
@@ -200,6 +208,15 @@ class AutopilotLink:
             self.state = replace(st, position_enu_m=pos, velocity_enu_m_s=ned_to_enu(vel),
                                  relative_altitude_m=msg.relative_alt / 1e3, position_time=now,
                                  home_amsl_m=alt - msg.relative_alt / 1e3)
+            self._position_boot_s = msg.time_boot_ms / 1e3
+        elif t == "SYSTEM_TIME":
+            if msg.time_unix_usec > 0:
+                self._boot_offset_s = msg.time_unix_usec / 1e6 - msg.time_boot_ms / 1e3
+        elif t == "ATTITUDE":
+            att = (float(msg.roll), float(msg.pitch), float(msg.yaw))
+            if all(math.isfinite(a) and abs(a) <= 2 * math.pi for a in att):
+                self.state = replace(st, attitude_rpy_rad=att)
+                self._add_pose(now, msg.time_boot_ms, att)
         elif t == "EXTENDED_SYS_STATE":
             self.state = replace(st, landed=msg.landed_state in (M.MAV_LANDED_STATE_ON_GROUND, M.MAV_LANDED_STATE_UNDEFINED))
         elif t == "SYS_STATUS":
@@ -211,6 +228,19 @@ class AutopilotLink:
             self._resolve(msg.command, msg.result == M.MAV_RESULT_ACCEPTED, _result_name(M, msg.result))
         elif t == "STATUSTEXT":
             log.info("autopilot STATUSTEXT: %s", str(msg.text)[:200])
+
+    def _add_pose(self, now: float, attitude_boot_ms: int, att: tuple[float, float, float]) -> None:
+        """One pose for the history, on the mission clock: the autopilot's own timestamps mapped by SYSTEM_TIME
+        (the arrival time `now` until one is heard), the position carried to the attitude's time."""
+        st = self.state
+        if st.position_enu_m is None or st.velocity_enu_m_s is None:
+            return
+        t_att = attitude_boot_ms / 1e3
+        pos = st.position_enu_m
+        if self._position_boot_s is not None and abs(t_att - self._position_boot_s) < 1.0:
+            pos = pos + (t_att - self._position_boot_s) * st.velocity_enu_m_s
+        t = t_att + self._boot_offset_s if self._boot_offset_s is not None else now
+        self._to_loop(self.poses.add, Pose(t, pos, *att, velocity_enu_m_s=st.velocity_enu_m_s))
 
     def _to_loop(self, fn: Callable[..., None], *args: Any) -> None:
         if self._loop is not None and not self._loop.is_closed():

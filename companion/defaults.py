@@ -48,3 +48,7 @@ AIRFRAME_A_MAX_M_S2 = 8.0
 MAVLINK_API_PORT_BASE = 14540
 MAVLINK_GCS_PORT = 14550
 ZENOH_PORT_BASE = 7447
+#: a field radar's scan older than this at the step start is not used (s)
+RADAR_MAX_AGE_S = 1.0
+#: SITL's field radar path: companion i listens for its SAPIENT radar node on 127.0.0.1:(base + i)
+RADAR_PORT_BASE = 5600

@@ -19,7 +19,7 @@ from __future__ import annotations
 import logging
 import stat
 from pathlib import Path
-from typing import Annotated, Literal
+from typing import TYPE_CHECKING, Annotated, Literal
 
 import numpy as np
 from pydantic import Field, field_validator, model_validator
@@ -36,6 +36,9 @@ from companion.safety import FaultAction, SafetyLimits, SafetyTimeouts, keepouts
 from companion.strict import (
     ConfigError, Finite, MissionName, NonNeg, PosVec3, PosVec6, Positive, Strict, Vec3, Vec6, load_toml, validate,
 )
+
+if TYPE_CHECKING:
+    from companion.sensing.transform import Mounting
 
 __all__ = ["ConfigError", "Strict", "MissionIn", "AgentConfigIn", "load_mission", "load_agent_config"]
 
@@ -266,6 +269,26 @@ class ZenohIn(Strict):
     tls_dir: str | None = None
 
 
+class FieldRadarIn(Strict):
+    """`[radar]` of an agent config: the radar this drone carries (docs/radar.md), with `radar_source` zenoh/sapient."""
+
+    #: SAPIENT (`radar_source = "sapient"`): the TCP address this companion listens on for its radar node
+    listen: Annotated[str, Field(pattern=r"^[A-Za-z0-9_.:-]+:[0-9]{1,5}$")] = "127.0.0.1:5601"
+    #: SAPIENT: the radar node's node_id (its UUID); messages from any other node are refused
+    node_id: Annotated[str, Field(min_length=1, max_length=64)] = "trackjam-radar"
+    lever_arm_frd_m: Vec3 = [0.0, 0.0, 0.0]  # the radar's position on the airframe (body FRD, m)
+    #: the radar's rotation relative to the body (roll, pitch, yaw; rad, ZYX): its boresight is its x axis
+    mounting_rpy_rad: Vec3 = [0.0, 0.0, 0.0]
+    #: a scan older than this at the step start is not used (then the step has no radar information)
+    max_age_s: Annotated[float, Field(gt=0, le=10, allow_inf_nan=False)] = D.RADAR_MAX_AGE_S
+
+    def mounting(self) -> "Mounting":
+        from companion.sensing.transform import Mounting
+
+        r, p, y = self.mounting_rpy_rad
+        return Mounting(tuple(self.lever_arm_frd_m), r, p, y)  # type: ignore[arg-type]
+
+
 class AgentConfigIn(Strict):
     """`config/agents/agentN.toml`: what differs per drone.
 
@@ -280,7 +303,10 @@ class AgentConfigIn(Strict):
     flavour: Literal["px4", "ardupilot", "auto"] = "auto"  # "auto": from the autopilot's heartbeat
     system_id: Annotated[int, Field(ge=1, le=255)] | None = None  # the autopilot's; default = agent_id
     zenoh: ZenohIn = ZenohIn()
-    radar_source: Literal["sim"] = "sim"  # the bridge's simulated radar (the only source so far)
+    #: "sim": the SITL bridge's world-frame radar (sim/radar/<id>); "zenoh": any radar driver publishing
+    #: agent/<id>/radar_scan; "sapient": a SAPIENT (BSI Flex 335) radar node over TCP at radar.listen
+    radar_source: Literal["sim", "zenoh", "sapient"] = "sim"
+    radar: FieldRadarIn = FieldRadarIn()
     clock: Literal["wall", "sim"] = "sim"  # "wall" in the field; "sim": the bridge's clock
     lockstep: bool = True  # with clock "sim": the bridge waits for our step_done (False: real-time SITL, deadlines)
     signing_key_file: str | None = None  # MAVLink 2 signing key (32 raw bytes or 64 hex digits), mode 0400/0600

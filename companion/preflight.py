@@ -11,7 +11,11 @@ and listens for up to `wait_s`:
   heartbeat seen is a verified one);
 - zenoh: the session opens on the configured endpoints and as many peers as there
   are connect endpoints (at least one) are connected; unreachable TCP endpoints are named;
-- radar: the configured radar source (``sim``: ``sim/radar/<id>``) delivers readings;
+- radar: the configured radar source delivers: ``sim``: readings on ``sim/radar/<id>``; a field radar
+  (``zenoh``: scans on ``agent/<id>/radar_scan``; ``sapient``: a SAPIENT node connecting to
+  ``radar.listen``): scans arrive, their measurement times are within ``radar.max_age_s`` of this
+  computer's clock (the scan time is on the mission clock, UNIX time in the field), and the mounting
+  the transform will use is shown;
 - clock: the step schedule assumes synchronised clocks (slot deadlines are wall-clock
   times in the field). Every trackjam session stamps its samples with its hybrid logical
   clock (`companion.zenoh_io`); the offset of a peer is estimated from (sample timestamp −
@@ -61,6 +65,7 @@ class PreflightSettings:
 class _Seen:
     radar: list[schema.SimRadar] = field(default_factory=list)
     radar_bad: int = 0
+    scans: list[tuple[schema.RadarScan, float]] = field(default_factory=list)  # field radar: scan, its arrival
     offsets: dict[str, list[float]] = field(default_factory=dict)  # publisher zid -> timestamp − receive time
 
     def bad_radar(self) -> None:
@@ -142,7 +147,25 @@ def _zenoh_check(cfg: AgentConfigIn, peers: int) -> Check:
     return Check("zenoh", False, f"{peers} of {want} peer(s) connected" + (f"; unreachable: {', '.join(bad)}" if bad else ""))
 
 
+def _field_radar_check(cfg: AgentConfigIn, mission: MissionIn, seen: _Seen, waited_s: float) -> Check:
+    r = cfg.radar
+    where = (f"SAPIENT node {r.node_id} at {r.listen}" if cfg.radar_source == "sapient"
+             else schema.keys.radar_scan(mission.mission, cfg.agent_id))
+    mount = f"mounting: lever arm {list(r.lever_arm_frd_m)} m, roll/pitch/yaw {list(r.mounting_rpy_rad)} rad"
+    if not seen.scans:
+        extra = f" ({seen.radar_bad} refused)" if seen.radar_bad else ""
+        return Check("radar", False, f"no scans from {where} in {waited_s:.1f} s{extra}; {mount}")
+    offsets = [scan.time_pertaining - arrived for scan, arrived in seen.scans]
+    worst = max(offsets, key=abs)
+    ok = abs(worst) <= r.max_age_s
+    empty = sum(1 for s, _ in seen.scans if not s.detections)
+    return Check("radar", ok, f"{len(seen.scans)} scan(s) ({empty} empty) from {where} in {waited_s:.1f} s; "
+                              f"scan time − clock {1e3 * worst:+.0f} ms (bound ±{1e3 * r.max_age_s:.0f} ms); {mount}")
+
+
 def _radar_check(cfg: AgentConfigIn, mission: MissionIn, seen: _Seen, waited_s: float) -> Check:
+    if cfg.radar_source != "sim":
+        return _field_radar_check(cfg, mission, seen, waited_s)
     key = schema.keys.sim_radar(mission.mission, cfg.agent_id)
     if not seen.radar:
         extra = f" ({seen.radar_bad} invalid)" if seen.radar_bad else ""
@@ -182,6 +205,7 @@ async def run_checks(cfg: AgentConfigIn, mission: MissionIn, settings: Preflight
     link: Any = None
     session: Any = None
     handles: list[Any] = []
+    radar_link: Any = None
     try:
         try:
             key = load_signing_key(cfg.signing_key_file) if cfg.signing_key_file else None
@@ -215,15 +239,37 @@ async def run_checks(cfg: AgentConfigIn, mission: MissionIn, settings: Preflight
                 if zid != own:
                     loop.call_soon_threadsafe(seen.offset, zid, ts.get_time().timestamp() - received)
 
-            handles.append(session.declare_subscriber(schema.keys.sim_radar(mission.mission, cfg.agent_id), on_radar))
+            def on_scan(sample: Any) -> None:
+                arrived = time.time()
+                try:
+                    msg = schema.decode_from(str(sample.key_expr), sample.payload.to_bytes(), schema.RadarScan)
+                except schema.SchemaError:
+                    loop.call_soon_threadsafe(seen.bad_radar)
+                    return
+                loop.call_soon_threadsafe(seen.scans.append, (msg, arrived))
+
+            if cfg.radar_source == "sim":
+                handles.append(session.declare_subscriber(schema.keys.sim_radar(mission.mission, cfg.agent_id), on_radar))
+            elif cfg.radar_source == "zenoh":
+                handles.append(session.declare_subscriber(schema.keys.radar_scan(mission.mission, cfg.agent_id), on_scan))
             handles.append(session.declare_subscriber(f"trackjam/{mission.mission}/**", on_any))
+        if cfg.radar_source == "sapient":
+            from companion.sensing.sapient_server import SapientServer
+
+            radar_link = SapientServer(cfg.radar.listen, cfg.radar.node_id, cfg.agent_id,
+                                       lambda scan: seen.scans.append((scan, time.time())))
+            try:
+                await radar_link.start()
+            except OSError as exc:
+                checks["radar"] = Check("radar", False, f"cannot listen on {cfg.radar.listen}: {exc}")
+                radar_link = None
         t0 = time.monotonic()
         next_beat = t0
         while True:
             waited = time.monotonic() - t0
             peers = 0 if session is None else len(list(session.info.peers_zid())) + len(list(session.info.routers_zid()))
             done = ((link is None or link.state.heartbeat_time is not None)
-                    and (session is None or (peers >= max(1, len(cfg.zenoh.connect)) and seen.radar
+                    and (session is None or (peers >= max(1, len(cfg.zenoh.connect)) and (seen.radar or seen.scans)
                                              and any(len(v) >= settings.min_clock_samples for v in seen.offsets.values()))))
             if done or waited >= settings.wait_s:
                 break
@@ -236,9 +282,12 @@ async def run_checks(cfg: AgentConfigIn, mission: MissionIn, settings: Preflight
             checks["autopilot"] = _autopilot_check(cfg, link, waited)
         if session is not None:
             checks["zenoh"] = _zenoh_check(cfg, peers)
-            checks["radar"] = _radar_check(cfg, mission, seen, waited)
+            checks.setdefault("radar", _radar_check(cfg, mission, seen, waited))
             checks["clock"] = _clock_check(seen, settings)
     finally:
+        if radar_link is not None:
+            seen.radar_bad += sum(radar_link.refused.values())
+            radar_link.close()
         for h in handles:
             h.undeclare()
         if session is not None:

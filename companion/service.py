@@ -30,7 +30,7 @@ from companion.sdnotify import Notifier
 from companion.setpoints import Flight
 from companion.signing import load_signing_key
 from companion.solver_worker import SolverWorker, WorkerError
-from companion.step.events import (Action, Adopt, Dropped, Joined, Left, Publish, Received, Solve, Solved, StepDone,
+from companion.step.events import (Action, Adopt, Dropped, FieldScan, Joined, Left, Publish, Received, Solve, Solved, StepDone,
                                    StepInput, Tick, Wake, WaitUntil)
 from companion.step.machine import StepConfig, StepMachine
 from companion.step.wire import STEP_MESSAGES, decode_sample
@@ -102,7 +102,10 @@ class Companion:
             self._handles.append(s.declare_subscriber(K.agent_all(self.m, topic), to_loop(loop, self._on_sample),
                                                       allowed_origin=zenoh.Locality.REMOTE))
         self._handles.append(s.declare_subscriber(K.sim_clock(self.m), to_loop(loop, self._on_sample)))
-        self._handles.append(s.declare_subscriber(K.sim_radar(self.m, self.id), to_loop(loop, self._on_sample)))
+        if self.cfg.radar_source == "sim":
+            self._handles.append(s.declare_subscriber(K.sim_radar(self.m, self.id), to_loop(loop, self._on_sample)))
+        elif self.cfg.radar_source == "zenoh":  # any radar driver on this drone, publishing under our id
+            self._handles.append(s.declare_subscriber(K.radar_scan(self.m, self.id), to_loop(loop, self._on_sample)))
         self._handles.append(s.liveliness().declare_subscriber(K.alive_all(self.m), to_loop(loop, self._on_alive),
                                                                history=True))
         for ck in (K.cmd(self.m, self.id), K.cmd(self.m, "all")):
@@ -151,8 +154,15 @@ class Companion:
             if isinstance(self.clock, SimTime):
                 self.clock.set(msg.sim_time_s)
             self._tick(msg.step, msg.sim_time_s)
+        elif isinstance(msg, schema.RadarScan):
+            self._on_scan(msg)
         elif isinstance(msg, STEP_MESSAGES):
             self._feed(Received(msg, self.wait_clock.now(), key))
+
+    def _on_scan(self, scan: schema.RadarScan) -> None:
+        """A field radar's scan, with the vehicle's pose at its measurement time."""
+        assert self.link is not None
+        self._feed(FieldScan(scan, self.link.poses.at(scan.time_pertaining), self.wait_clock.now()))
 
     def _on_alive(self, key: str, data: bytes, is_put: bool) -> None:
         try:
@@ -339,7 +349,13 @@ class Companion:
     async def run(self) -> None:
         loop = asyncio.get_running_loop()
         self._open(loop)
+        radar_link = None
         try:
+            if self.cfg.radar_source == "sapient":
+                from companion.sensing.sapient_server import SapientServer
+
+                radar_link = SapientServer(self.cfg.radar.listen, self.cfg.radar.node_id, self.id, self._on_scan)
+                await radar_link.start()
             # the first P1 in a fresh worker pays for imports and model building (about 1 s): not in step 1
             assert self._worker is not None
             await self._worker.call(pipeline.target_controls, self.machine.tm, np.zeros(6), self.machine.ps.horizon,
@@ -359,6 +375,8 @@ class Companion:
                 for t in tasks:
                     t.cancel()
         finally:
+            if radar_link is not None:
+                radar_link.close()
             if self._wake is not None:
                 self._wake.cancel()
             self.notifier.stopping()

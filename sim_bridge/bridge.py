@@ -28,7 +28,9 @@ from companion import schema
 from companion.frames import GeodeticOrigin, ned_to_enu
 from companion.schema import keys
 from companion.signing import load_signing_key, parse_signing_key
+from companion.sensing.transform import Mounting, Pose
 from sim_bridge.fault_injection import VehicleFaults
+from sim_bridge.field_radar import SapientSender, simulate_scan
 from sim_bridge.mavlink_endpoint import MavlinkEndpoint, Signing
 from sim_bridge.pty_link import PtyLink
 from sim_bridge.tlog import TlogWriter
@@ -132,6 +134,12 @@ class Bridge:
         self.target = Target(scenario.target_spec(), np.random.default_rng(seeds[0]))
         self._radar_rngs = {sv.agent_id: np.random.default_rng(s) for sv, s in zip(self.vehicles, seeds[1:])}
         self.Sigma = np.diag(scenario.radar.Sigma_diag)
+        #: the field path (`[sitl] radar_path = "sapient"`): each drone's radar emulated in its frame, sent as SAPIENT
+        self._field: dict[int, SapientSender] = {}
+        if scenario.sitl.radar_path == "sapient":
+            for a in scenario.agents:
+                self._field[a.id] = SapientSender(a.mavlink_host or "127.0.0.1", scenario.sitl.radar_port_base + a.id,
+                                                  f"sitl-radar-{a.id}")
         self.step = 0
         self.sim_time = 0.0
         self.stats = BridgeStats()
@@ -200,6 +208,8 @@ class Bridge:
                                                             history=True))
 
     def close(self) -> None:
+        for tx in self._field.values():
+            tx.close()
         for sv in self.vehicles:
             if sv.links is not None:
                 sv.links.close()
@@ -318,6 +328,9 @@ class Bridge:
     def _publish_radar(self, step: int, t: float, readings: tuple[RadarReading, ...]) -> None:
         if self._session is None:
             return
+        if self._field:
+            self._field_scans(t)
+            return
         for r in readings:
             meas = None if r.measurement is None else tuple(float(x) for x in r.measurement)
             if meas is not None and meas[0] < 0:  # range + noise below 0 next to the target: a radar reads 0
@@ -325,6 +338,21 @@ class Bridge:
             msg = schema.SimRadar(sender="bridge", time_pertaining=t, time_sent=max(self.now(), 0.0), agent_id=r.agent_id,
                                   step=step, detected=meas is not None, measurement=meas)
             self._pubs[f"radar/{r.agent_id}"].put(schema.encode(msg))
+
+    def _field_scans(self, t: float) -> None:
+        """The field path: every drone's radar scan at time t, in its own frame, with the vehicle's attitude."""
+        f = self.sc.sitl.field_radar
+        mount = Mounting(tuple(f.lever_arm_frd_m), *f.mounting_rpy_rad)  # type: ignore[arg-type]
+        vol = schema.ScanVolume(max_range_m=self.sc.radar.range_m, azimuth_min_rad=f.azimuth_limits_rad[0],
+                                azimuth_max_rad=f.azimuth_limits_rad[1], elevation_min_rad=f.elevation_limits_rad[0],
+                                elevation_max_rad=f.elevation_limits_rad[1])
+        tgt = self.target.state[:3]
+        for sv in self.vehicles:
+            v = sv.vehicle
+            pose = Pose(t, sv.endpoint.mission_enu(), v.roll_rad, v.pitch_rad, v.yaw_rad)
+            scan = simulate_scan(t, sv.agent_id, tgt, pose, mount, vol, self.sc.radar.range_m, np.asarray(f.sigma),
+                                 self._radar_rngs[sv.agent_id], sensor=f"sitl-radar-{sv.agent_id}")
+            self._field[sv.agent_id].send(scan)
 
     def _radar_between_steps(self, t: float, target_pos: np.ndarray) -> None:
         """With radar.rate_hz above the step rate: extra readings at multiples of 1/rate inside the step.

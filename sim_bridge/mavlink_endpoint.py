@@ -49,7 +49,7 @@ DEFAULT_PERIODS: dict[int, float] = {
     M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: 0.1, M.MAVLINK_MSG_ID_LOCAL_POSITION_NED: 0.1,
     M.MAVLINK_MSG_ID_ATTITUDE: 0.1, M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: 1.0,
     M.MAVLINK_MSG_ID_HOME_POSITION: 5.0, M.MAVLINK_MSG_ID_GPS_RAW_INT: 1.0,
-    M.MAVLINK_MSG_ID_BATTERY_STATUS: 1.0,
+    M.MAVLINK_MSG_ID_BATTERY_STATUS: 1.0, M.MAVLINK_MSG_ID_SYSTEM_TIME: 1.0,
 }
 #: 10 µs ticks from the UNIX epoch to 2015-01-01, the MAVLink signing epoch.
 SIGNING_EPOCH_S = 1420070400
@@ -440,6 +440,11 @@ class MavlinkEndpoint:
         p = self.vehicle.position_ned
         return self.home_enu + np.array([p[1], p[0], -p[2]])
 
+    def system_time(self, now: float) -> Any:
+        """SYSTEM_TIME: boot time against the "UNIX" time, which in SITL is the simulation's mission clock, so a
+        client can put ATTITUDE/LOCAL_POSITION_NED (stamped in boot time) on the mission clock."""
+        return M.MAVLink_system_time_message(int(round(now * 1e6)), self._boot_ms(now))
+
     def local_position(self, now: float) -> Any:
         p, vel = self.vehicle.position_ned, self.vehicle.velocity_ned
         return M.MAVLink_local_position_ned_message(self._boot_ms(now), *map(float, p), *map(float, vel))
@@ -498,6 +503,7 @@ _REQUESTABLE: dict[int, Callable[[MavlinkEndpoint, float], Any]] = {
     M.MAVLINK_MSG_ID_HOME_POSITION: MavlinkEndpoint.home_position,
     M.MAVLINK_MSG_ID_GPS_RAW_INT: MavlinkEndpoint.gps_raw,
     M.MAVLINK_MSG_ID_BATTERY_STATUS: MavlinkEndpoint.battery_status,
+    M.MAVLINK_MSG_ID_SYSTEM_TIME: MavlinkEndpoint.system_time,
     M.MAVLINK_MSG_ID_AUTOPILOT_VERSION: MavlinkEndpoint.autopilot_version,
 }
 _HANDLERS: dict[str, Callable[[MavlinkEndpoint, str, Any, float], None]] = {

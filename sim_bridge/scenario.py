@@ -24,7 +24,7 @@ from pydantic import Field, model_validator
 
 from companion import defaults as D
 from companion.mission import Backend, MissionIn
-from companion.strict import ConfigError, NonNeg, Port, Positive, Strict, Vec3, load_toml, validate
+from companion.strict import ConfigError, NonNeg, Finite, Port, PosVec3, Positive, Strict, Vec3, load_toml, validate
 from sim_bridge.target_behaviour import TargetBehaviourIn
 
 if TYPE_CHECKING:
@@ -109,6 +109,20 @@ class BridgeIn(Strict):
 SitlPort = Annotated[int, Field(ge=1024, le=65000)]
 
 
+Vec2 = Annotated[list[Finite], Field(min_length=2, max_length=2)]
+
+
+class FieldRadarSimIn(Strict):
+    """`[sitl.field_radar]`: the radar each drone carries, as the bridge emulates it on the field path."""
+
+    lever_arm_frd_m: Vec3 = [0.10, 0.0, 0.05]  # on the airframe (body FRD, m)
+    mounting_rpy_rad: Vec3 = [0.0, -0.1, 0.0]  # sensor → body (rad, ZYX): boresight forward, tilted 0.1 rad down
+    azimuth_limits_rad: Vec2 = [-3.14159, 3.14159]  # the volume a scan covers, in the sensor frame
+    elevation_limits_rad: Vec2 = [-1.5707, 1.5707]
+    #: 1-σ noise of range (m), azimuth and elevation (rad): the paper's Σ (diag 0.5, π/50, π/50) as standard deviations
+    sigma: PosVec3 = [0.7071, 0.2507, 0.2507]
+
+
 class SitlIn(Strict):
     """`[sitl]`: how `trackjam sitl` lays out its processes. Signed MAVLink over mTLS + ACL unless `insecure`."""
 
@@ -131,6 +145,11 @@ class SitlIn(Strict):
     console_port: SitlPort = 8080  # `trackjam sitl --console`: the console's HTTP port on 127.0.0.1
     #: free space the run directory needs at start (recording, logs, tlogs); less is an error before any part starts
     min_free_mb: Annotated[float, Field(ge=0, le=1e6)] = 50.0
+    #: "sim": the bridge hands each companion the paper's world-frame measurement (sim/radar/<id>); "sapient": each
+    #: drone's radar emulated in its own frame (mounting, attitude), sent as SAPIENT over TCP: the field path
+    radar_path: Literal["sim", "sapient"] = "sim"
+    radar_port_base: SitlPort = D.RADAR_PORT_BASE  # sapient: companion i listens on base + i
+    field_radar: FieldRadarSimIn = FieldRadarSimIn()
 
 
 class ScenarioIn(MissionIn):

@@ -70,6 +70,7 @@ class Pose:
     roll_rad: float
     pitch_rad: float
     yaw_rad: float
+    velocity_enu_m_s: Array | None = None  # for carrying the newest pose a little past its time
 
     def body_to_enu(self) -> Array:
         return C_ENU_NED @ rotation_zyx(self.roll_rad, self.pitch_rad, self.yaw_rad)
@@ -137,7 +138,9 @@ class PoseHistory:
         while self._poses and pose.time_s - self._poses[0].time_s > self.span_s:
             self._poses.popleft()
 
-    def at(self, t: float, tolerance_s: float = 0.05) -> Pose | None:
+    def at(self, t: float, tolerance_s: float = 0.2) -> Pose | None:
+        """The pose at t; up to `tolerance_s` past the newest one, that pose carried on at its velocity
+        (telemetry at 10 Hz trails a scan by up to 0.1 s), attitude held."""
         if not self._poses:
             return None
         times = [p.time_s for p in self._poses]
@@ -147,12 +150,18 @@ class PoseHistory:
         if i <= 0:
             return self._poses[0]
         if i >= len(times):
-            return self._poses[-1]
+            last = self._poses[-1]
+            if last.velocity_enu_m_s is None:
+                return last
+            pos = np.asarray(last.position_enu_m, float) + (t - last.time_s) * np.asarray(last.velocity_enu_m_s, float)
+            return Pose(t, pos, last.roll_rad, last.pitch_rad, last.yaw_rad, last.velocity_enu_m_s)
         a, b = self._poses[i - 1], self._poses[i]
         f = (t - a.time_s) / (b.time_s - a.time_s)
         pos = (1 - f) * np.asarray(a.position_enu_m, float) + f * np.asarray(b.position_enu_m, float)
         roll, pitch, yaw = _slerp_zyx(a, b, f)
-        return Pose(t, pos, roll, pitch, yaw)
+        vel = None if a.velocity_enu_m_s is None or b.velocity_enu_m_s is None else \
+            (1 - f) * np.asarray(a.velocity_enu_m_s, float) + f * np.asarray(b.velocity_enu_m_s, float)
+        return Pose(t, pos, roll, pitch, yaw, vel)
 
 
 def _slerp_zyx(a: Pose, b: Pose, f: float) -> tuple[float, float, float]:

@@ -41,6 +41,16 @@ class Received:
 
 
 @dataclass(frozen=True)
+class FieldScan:
+    """A field radar's scan (`radar_source` zenoh/sapient) with the vehicle's pose at its measurement time
+    (`companion.sensing.transform.Pose`, looked up by the shell in the autopilot's history; None: unknown)."""
+
+    scan: schema.RadarScan
+    pose: Any
+    now: float
+
+
+@dataclass(frozen=True)
 class Joined:
     agent_id: int
     now: float
@@ -69,7 +79,7 @@ class Wake:
     now: float
 
 
-StepInput = Tick | Received | Joined | Left | Solved | Wake
+StepInput = Tick | Received | FieldScan | Joined | Left | Solved | Wake
 
 # ---------------------------------------------------------------- actions
 

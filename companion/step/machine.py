@@ -30,14 +30,17 @@ from typing import Any
 import numpy as np
 
 from companion import pipeline, plausibility, schema
-from companion.core.estimation.particle_filter import GaussianResetFilter
+from companion.core.estimation.particle_filter import Covered, GaussianResetFilter
 from companion.core.planning.p3 import Weights
 from companion.mission import AgentConfigIn, MissionIn
 from companion.safety import SafetyDecision, SafetyInputs, SafetySupervisor
 from companion.slots import Slot, constant_velocity_plan, predicted_plan, schedule
+from companion.sensing import field_radar
+from companion.sensing.field_radar import FieldRadarState
+from companion.sensing.transform import Mounting
 from companion.step.admission import PeerStore
-from companion.step.events import (Action, Adopt, Dropped, Joined, Left, Publish, Received, Solve, Solved, StepDone,
-                                   StepInput, Tick, Wake, WaitUntil)
+from companion.step.events import (Action, Adopt, Dropped, FieldScan, Joined, Left, Publish, Received, Solve, Solved,
+                                   StepDone, StepInput, Tick, Wake, WaitUntil)
 
 Array = pipeline.Array
 log = logging.getLogger(__name__)
@@ -50,6 +53,10 @@ class StepConfig:
     agent_id: int
     lockstep: bool = True  # someone (the bridge, the runner) waits for the team: waits bounded by peer_wait_s
     radar_per_step: bool = True  # radar reports carry the step (the simulated radar); False: newest fresh report
+    #: "sim": the bridge's world-frame SimRadar; "zenoh"/"sapient": a field radar's scans (FieldScan inputs)
+    radar_source: str = "sim"
+    mounting: Mounting = Mounting()
+    radar_max_age_s: float = 1.0
     peer_wait_s: float = 2.0
     fuse_window_s: float = 0.3
     per_solve_budget_s: float = 0.5
@@ -59,7 +66,12 @@ class StepConfig:
     def of(cls, cfg: AgentConfigIn) -> "StepConfig":
         sim = cfg.clock == "sim"
         return cls(cfg.agent_id, lockstep=sim and cfg.lockstep, radar_per_step=sim, peer_wait_s=cfg.peer_wait_s,
-                   fuse_window_s=cfg.fuse_window_s, per_solve_budget_s=cfg.per_solve_budget_s)
+                   fuse_window_s=cfg.fuse_window_s, per_solve_budget_s=cfg.per_solve_budget_s,
+                   radar_source=cfg.radar_source, mounting=cfg.radar.mounting(), radar_max_age_s=cfg.radar.max_age_s)
+
+    @property
+    def field_radar(self) -> bool:
+        return self.radar_source != "sim"
 
 
 class Phase(str, enum.Enum):
@@ -125,6 +137,7 @@ class StepMachine:
         self.last_tick: int | None = None  # newest step ticked
         self.last_step: int | None = None  # newest step finished
         self._radar_latest: tuple[schema.SimRadar, float] | None = None  # radar_per_step False: report, arrival
+        self.field = FieldRadarState()  # a field radar's scans awaiting the next step
         self._clock_ref: tuple[float, float] | None = None  # (mission time, `now`) of the newest tick started
         self._cur: _Step | None = None
         self._pending: Tick | None = None
@@ -137,6 +150,8 @@ class StepMachine:
             self._on_tick(inp, out)
         elif isinstance(inp, Received):
             self._on_received(inp, out)
+        elif isinstance(inp, FieldScan):
+            field_radar.accept(self.field, [(inp.scan, inp.pose)])
         elif isinstance(inp, Joined):
             if inp.agent_id != self.id:
                 self.live.add(inp.agent_id)
@@ -308,7 +323,10 @@ class StepMachine:
             phase = cur.phase
             try:
                 if phase is Phase.RADAR:
-                    if self.cfg.radar_per_step and cur.step not in self.store.radar and now < cur.deadline:
+                    if self.cfg.field_radar:
+                        if self.cfg.lockstep and not field_radar.has_scan_for(self.field, cur.t) and now < cur.deadline:
+                            break
+                    elif self.cfg.radar_per_step and cur.step not in self.store.radar and now < cur.deadline:
                         break
                     self._estimate(cur, now, out)
                 elif phase is Phase.ESTIMATES:
@@ -343,18 +361,24 @@ class StepMachine:
     def _estimate(self, cur: _Step, now: float, out: list[Action]) -> None:
         """Step 3: the particle filter, then publish our estimate (step 4's input for the team)."""
         cur.record["radar_wait_s"] = now - cur.mark
-        if self.cfg.radar_per_step:
-            r = self.store.radar.pop(cur.step, None)
-        else:
-            latest, self._radar_latest = self._radar_latest, None
-            r = latest[0] if latest is not None and now - latest[1] <= self.dt else None
-        y = None if r is None or not r.detected or r.measurement is None else np.asarray(r.measurement, float)
-        cur.y = y
         pos = cur.state[0:3]
-        if self.tracking:
-            res = pipeline.local_estimate(self.filter, *self.fused, self.predicted_control, y, pos, self.rng)
+        Sigma: Array | None = None
+        covered: Covered | None = None
+        if self.cfg.field_radar:
+            y, Sigma, covered = self._field_radar(cur, pos)
         else:
-            res = pipeline.initial_estimate(self.filter, *self.fused, y, pos, self.rng)
+            if self.cfg.radar_per_step:
+                r = self.store.radar.pop(cur.step, None)
+            else:
+                latest, self._radar_latest = self._radar_latest, None
+                r = latest[0] if latest is not None and now - latest[1] <= self.dt else None
+            y = None if r is None or not r.detected or r.measurement is None else np.asarray(r.measurement, float)
+        cur.y = y
+        if self.tracking:
+            res = pipeline.local_estimate(self.filter, *self.fused, self.predicted_control, y, pos, self.rng, Sigma,
+                                          covered)
+        else:
+            res = pipeline.initial_estimate(self.filter, *self.fused, y, pos, self.rng, Sigma, covered)
         self.tracking = True
         if res.degenerate:
             self._event(out, now, "error", "particle filter degenerate: kept the predicted prior", "warning", cur.step)
@@ -369,6 +393,20 @@ class StepMachine:
             self._event(out, now, "detection", "target detected", step=cur.step)
         wait = self.cfg.peer_wait_s if self.cfg.lockstep else max(0.0, cur.start + self.cfg.fuse_window_s / 2 - now)
         self._enter(cur, Phase.ESTIMATES, now, now + wait)
+
+    def _field_radar(self, cur: _Step, pos: Array) -> tuple[Array | None, Array | None, Covered | None]:
+        """The field radar's verdict for this step against the prior the filter will predict (eq. state_prediction)."""
+        model = self.filter.model
+        mean, cov = self.fused
+        if self.tracking:
+            mean = model.step(mean, self.predicted_control)
+            cov = model.Phi @ cov @ model.Phi.T + self.filter.Q
+        verdict = field_radar.select(self.field, self.cfg.mounting, cur.t, pos, mean, cov, self.cfg.radar_max_age_s)
+        cur.record.update(radar=verdict.kind, radar_clutter=verdict.clutter,
+                          radar_refused=dict(self.field.refused))
+        if verdict.ret is not None:
+            cur.record["radar_age_s"] = round(verdict.ret.age_s, 4)
+        return field_radar.filter_inputs(verdict, self.cfg.mounting)
 
     def _fuse(self, cur: _Step, now: float, out: list[Action]) -> None:
         """Step 4: covariance intersection over our estimate and the team's of this step; then ask for P1."""

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from companion.mission import AgentConfigIn, ZenohIn
+from companion.mission import AgentConfigIn, FieldRadarIn, ZenohIn
 from companion.strict import ConfigError
 from sim_bridge.scenario import ScenarioIn, SitlIn, load_scenario
 from sim_bridge.sitl.netns import NetnsLayout
@@ -86,6 +86,16 @@ def dump_toml(data: dict[str, Any]) -> str:
 def dump_model(model: Any) -> str:
     """A config model as the TOML its own loader reads back (None fields are the defaults: left out)."""
     return dump_toml(model.model_dump(mode="json", exclude_none=True))
+
+
+def _field_radar(sitl: SitlIn, aid: int, host: str) -> dict[str, Any]:
+    """The agent config's radar keys: the field path listens for its emulated SAPIENT radar node."""
+    if sitl.radar_path != "sapient":
+        return {}
+    f = sitl.field_radar
+    return {"radar_source": "sapient", "radar": FieldRadarIn(
+        listen=f"{host}:{sitl.radar_port_base + aid}", node_id=f"sitl-radar-{aid}",
+        lever_arm_frd_m=list(f.lever_arm_frd_m), mounting_rpy_rad=list(f.mounting_rpy_rad))}
 
 
 def load(scenario_path: str | Path) -> ScenarioIn:
@@ -177,7 +187,8 @@ def prepare(scenario_path: str | Path, out_dir: str | Path, realtime: bool = Fal
             per_solve_budget_s=sitl.per_solve_budget_s, seed=sc.seed,
             signing_key_file=sitl.signing_key_file or None, insecure=sitl.insecure,
             zenoh=ZenohIn(listen=[f"{proto}/{agent_host(a.id)}:{zb + a.id}"], connect=[bridge_ep],
-                          tls_dir=sitl.tls_dir or None))
+                          tls_dir=sitl.tls_dir or None),
+            **_field_radar(sitl, a.id, agent_host(a.id)))
         f = out / "agents" / f"agent{a.id}.toml"
         f.write_text(dump_model(cfg), encoding="utf-8")
         agent_files[a.id] = f

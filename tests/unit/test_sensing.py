@@ -102,7 +102,7 @@ def test_pose_history_interpolates_yaw_the_short_way_and_refuses_outside_its_spa
     assert mid is not None
     assert abs(abs(mid.yaw_rad) - math.pi) < 1e-6  # through 180°, not through 0°
     np.testing.assert_allclose(mid.position_enu_m, [1.0, 0.0, 0.0])
-    assert h.at(2.0) is None and h.at(-1.0) is None
+    assert h.at(2.0) is None and h.at(-1.0) is None and h.at(1.1) is not None
 
 
 def _scan(t: float, dets: list[tuple[float, float, float]], **vol: float) -> schema.RadarScan:
