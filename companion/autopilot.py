@@ -26,7 +26,7 @@ from numpy.typing import NDArray
 
 from companion.frames import GeodeticOrigin, enu_to_ned, ned_to_enu
 from companion.mavlink_url import parse_mavlink_url
-from companion.sensing.transform import Pose, PoseHistory
+from companion.sensing.transform import Pose
 
 Array = NDArray[np.float64]
 log = logging.getLogger(__name__)
@@ -131,9 +131,9 @@ class AutopilotLink:
         self._thread: threading.Thread | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
         self._pending: dict[int, asyncio.Future[CommandResult]] = {}
-        #: the vehicle's recent poses (position with each ATTITUDE), kept on the event loop: a field radar's
-        #: scan is put in the mission frame with the pose of its measurement time
-        self.poses = PoseHistory()
+        #: called on the event loop with each pose (position with each ATTITUDE, on the mission clock): a field
+        #: radar's scan is put in the mission frame with the pose of its measurement time
+        self.on_pose: Callable[[Pose], None] | None = None
         self._boot_offset_s: float | None = None  # mission clock − autopilot boot clock (SYSTEM_TIME)
         self._position_boot_s: float | None = None
         #: the autopilot's LOCAL_POSITION_NED origin in the mission frame, for position setpoints (None: none sent)
@@ -240,7 +240,8 @@ class AutopilotLink:
         if self._position_boot_s is not None and abs(t_att - self._position_boot_s) < 1.0:
             pos = pos + (t_att - self._position_boot_s) * st.velocity_enu_m_s
         t = t_att + self._boot_offset_s if self._boot_offset_s is not None else now
-        self._to_loop(self.poses.add, Pose(t, pos, *att, velocity_enu_m_s=st.velocity_enu_m_s))
+        if self.on_pose is not None:
+            self._to_loop(self.on_pose, Pose(t, pos, *att, velocity_enu_m_s=st.velocity_enu_m_s))
 
     def _to_loop(self, fn: Callable[..., None], *args: Any) -> None:
         if self._loop is not None and not self._loop.is_closed():

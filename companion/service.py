@@ -30,8 +30,8 @@ from companion.sdnotify import Notifier
 from companion.setpoints import Flight
 from companion.signing import load_signing_key
 from companion.solver_worker import SolverWorker, WorkerError
-from companion.step.events import (Action, Adopt, Dropped, FieldScan, Joined, Left, Publish, Received, Solve, Solved, StepDone,
-                                   StepInput, Tick, Wake, WaitUntil)
+from companion.step.events import (Action, Adopt, Dropped, FieldScan, Joined, Left, PoseSample, Publish, Received,
+                                   Solve, Solved, StepDone, StepInput, Tick, Wake, WaitUntil)
 from companion.step.machine import StepConfig, StepMachine
 from companion.step.wire import STEP_MESSAGES, decode_sample
 
@@ -87,6 +87,8 @@ class Companion:
         key = load_signing_key(self.cfg.signing_key_file) if self.cfg.signing_key_file else None
         self.link = AutopilotLink(self.cfg.autopilot_url, self.origin, self.clock.now,
                                   system_id=self.cfg.system_id or self.id, flavour=self.cfg.flavour, signing_key=key)
+        if self.cfg.radar_source != "sim":  # a field radar's scans need the vehicle's pose at their time
+            self.link.on_pose = lambda pose: self._feed(PoseSample(pose, self.wait_clock.now()))
         self.link.start(loop)
         z = self.cfg.zenoh
         self._session = s = open_session(z.listen, z.connect, tls_dir=z.tls_dir, tls_name=f"agent-{self.id}",
@@ -160,9 +162,7 @@ class Companion:
             self._feed(Received(msg, self.wait_clock.now(), key))
 
     def _on_scan(self, scan: schema.RadarScan) -> None:
-        """A field radar's scan, with the vehicle's pose at its measurement time."""
-        assert self.link is not None
-        self._feed(FieldScan(scan, self.link.poses.at(scan.time_pertaining), self.wait_clock.now()))
+        self._feed(FieldScan(scan, self.wait_clock.now()))
 
     def _on_alive(self, key: str, data: bytes, is_put: bool) -> None:
         try:

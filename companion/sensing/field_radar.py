@@ -1,7 +1,7 @@
 """From a field radar's scans to what one filter step takes (sans-I/O: scans with their poses in, a verdict out).
 
-Per step the companion holds the scans that arrived since the last one, each with the vehicle's pose at
-its measurement time (the shell looks it up in the autopilot's pose history). The newest scan whose
+Per step the companion holds the scans that arrived since the last one and the vehicle's recent poses
+(from the autopilot's telemetry, on the mission clock). The newest scan whose
 measurement time lies in (t − max_age, t + tolerance] decides:
 
 * a scan with returns: the return nearest (Mahalanobis, in the world frame) to the prior's predicted
@@ -25,7 +25,7 @@ from numpy.typing import NDArray
 
 from companion import schema
 from companion.core.estimation.particle_filter import Covered
-from companion.sensing.transform import Mounting, Pose, WorldReturn, in_scan_volume, world_return
+from companion.sensing.transform import Mounting, Pose, PoseHistory, WorldReturn, in_scan_volume, world_return
 
 Array = NDArray[np.float64]
 
@@ -44,18 +44,22 @@ class StepRadar:
 
 @dataclass
 class FieldRadarState:
-    """Scans received (with the pose at their time) and not yet used; counters of what was refused and why."""
+    """Scans received and not yet used, the vehicle's recent poses; counters of what was refused and why."""
 
-    pending: list[tuple[schema.RadarScan, Pose | None]] = field(default_factory=list)
+    pending: list[schema.RadarScan] = field(default_factory=list)
+    poses: PoseHistory = field(default_factory=PoseHistory)
     refused: dict[str, int] = field(default_factory=dict)
 
     def refuse(self, reason: str) -> None:
         self.refused[reason] = self.refused.get(reason, 0) + 1
 
 
-def has_scan_for(state: FieldRadarState, step_time: float, tolerance_s: float = 0.05) -> bool:
-    """A scan measured at or after the step start is in (lock-step waits for it, as for the simulated radar)."""
-    return any(s.time_pertaining >= step_time - tolerance_s for s, _ in state.pending)
+def ready_for(state: FieldRadarState, step_time: float, tolerance_s: float = 0.05) -> bool:
+    """A scan measured at or after the step start is in, and poses up to its time (lock-step waits for both,
+    as for the simulated radar: telemetry and scans come over different links)."""
+    scans = [s for s in state.pending if s.time_pertaining >= step_time - tolerance_s]
+    newest = state.poses.newest_time()
+    return bool(scans) and newest is not None and newest >= max(s.time_pertaining for s in scans) - 0.1
 
 
 def select(
@@ -64,13 +68,14 @@ def select(
 ) -> StepRadar:
     """The step's radar verdict from the pending scans; the pending list is emptied."""
     scans, state.pending = state.pending, []
-    usable = [(s, p) for s, p in scans if step_time - max_age_s < s.time_pertaining <= step_time + tolerance_s]
-    for s, _ in scans:
+    usable = [s for s in scans if step_time - max_age_s < s.time_pertaining <= step_time + tolerance_s]
+    for s in scans:
         if not step_time - max_age_s < s.time_pertaining <= step_time + tolerance_s:
             state.refuse("scan outside the step window" if s.time_pertaining <= step_time else "scan from the future")
     if not usable:
         return StepRadar("none", reason="no scan in the step window")
-    scan, pose = max(usable, key=lambda sp: sp[0].time_pertaining)
+    scan = max(usable, key=lambda s: s.time_pertaining)
+    pose = state.poses.at(scan.time_pertaining)
     if pose is None:
         state.refuse("no vehicle pose at the scan time")
         return StepRadar("none", reason="no vehicle pose at the scan time")
@@ -111,10 +116,10 @@ def filter_inputs(verdict: StepRadar, mounting: Mounting) -> tuple[Array | None,
     return None, None, lambda points: np.zeros(len(points), dtype=bool)
 
 
-def accept(state: FieldRadarState, scans: Iterable[tuple[schema.RadarScan, Pose | None]]) -> None:
-    """Queue decoded scans with their poses for the next step (bounded: a flooding driver cannot grow memory)."""
-    for sp in scans:
+def accept(state: FieldRadarState, scans: Iterable[schema.RadarScan]) -> None:
+    """Queue decoded scans for the next step (bounded: a flooding driver cannot grow memory)."""
+    for s in scans:
         if len(state.pending) >= 256:
             state.refuse("too many scans pending")
             continue
-        state.pending.append(sp)
+        state.pending.append(s)

@@ -138,6 +138,9 @@ class PoseHistory:
         while self._poses and pose.time_s - self._poses[0].time_s > self.span_s:
             self._poses.popleft()
 
+    def newest_time(self) -> float | None:
+        return self._poses[-1].time_s if self._poses else None
+
     def at(self, t: float, tolerance_s: float = 0.2) -> Pose | None:
         """The pose at t; up to `tolerance_s` past the newest one, that pose carried on at its velocity
         (telemetry at 10 Hz trails a scan by up to 0.1 s), attitude held."""

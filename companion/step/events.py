@@ -42,10 +42,18 @@ class Received:
 
 @dataclass(frozen=True)
 class FieldScan:
-    """A field radar's scan (`radar_source` zenoh/sapient) with the vehicle's pose at its measurement time
-    (`companion.sensing.transform.Pose`, looked up by the shell in the autopilot's history; None: unknown)."""
+    """A field radar's scan (`radar_source` zenoh/sapient); it is put in the mission frame with the pose of
+    its measurement time when the step uses it."""
 
     scan: schema.RadarScan
+    now: float
+
+
+@dataclass(frozen=True)
+class PoseSample:
+    """The vehicle's pose (`companion.sensing.transform.Pose`: position, attitude, on the mission clock) from
+    the autopilot's telemetry, for a field radar's scans."""
+
     pose: Any
     now: float
 
@@ -79,7 +87,7 @@ class Wake:
     now: float
 
 
-StepInput = Tick | Received | FieldScan | Joined | Left | Solved | Wake
+StepInput = Tick | Received | FieldScan | PoseSample | Joined | Left | Solved | Wake
 
 # ---------------------------------------------------------------- actions
 

@@ -39,8 +39,8 @@ from companion.sensing import field_radar
 from companion.sensing.field_radar import FieldRadarState
 from companion.sensing.transform import Mounting
 from companion.step.admission import PeerStore
-from companion.step.events import (Action, Adopt, Dropped, FieldScan, Joined, Left, Publish, Received, Solve, Solved,
-                                   StepDone, StepInput, Tick, Wake, WaitUntil)
+from companion.step.events import (Action, Adopt, Dropped, FieldScan, Joined, Left, PoseSample, Publish, Received,
+                                   Solve, Solved, StepDone, StepInput, Tick, Wake, WaitUntil)
 
 Array = pipeline.Array
 log = logging.getLogger(__name__)
@@ -151,7 +151,9 @@ class StepMachine:
         elif isinstance(inp, Received):
             self._on_received(inp, out)
         elif isinstance(inp, FieldScan):
-            field_radar.accept(self.field, [(inp.scan, inp.pose)])
+            field_radar.accept(self.field, [inp.scan])
+        elif isinstance(inp, PoseSample):
+            self.field.poses.add(inp.pose)
         elif isinstance(inp, Joined):
             if inp.agent_id != self.id:
                 self.live.add(inp.agent_id)
@@ -324,7 +326,7 @@ class StepMachine:
             try:
                 if phase is Phase.RADAR:
                     if self.cfg.field_radar:
-                        if self.cfg.lockstep and not field_radar.has_scan_for(self.field, cur.t) and now < cur.deadline:
+                        if self.cfg.lockstep and not field_radar.ready_for(self.field, cur.t) and now < cur.deadline:
                             break
                     elif self.cfg.radar_per_step and cur.step not in self.store.radar and now < cur.deadline:
                         break

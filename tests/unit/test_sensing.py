@@ -117,6 +117,11 @@ def _scan(t: float, dets: list[tuple[float, float, float]], **vol: float) -> sch
 SIGMA = np.diag([0.5, 0.06, 0.06])
 
 
+def _poses(st: field_radar.FieldRadarState) -> None:
+    for dt in (-1.0, -0.5, 0.0):
+        st.poses.add(Pose(POSE.time_s + dt, POSE.position_enu_m, POSE.roll_rad, POSE.pitch_rad, POSE.yaw_rad))
+
+
 def _ll(particles: np.ndarray, v: field_radar.StepRadar, mount: Mounting) -> np.ndarray:
     y, Sigma, covered = field_radar.filter_inputs(v, mount)
     return log_likelihood(particles, y, POSE.position_enu_m, 20.0, SIGMA if Sigma is None else Sigma, covered)
@@ -124,9 +129,11 @@ def _ll(particles: np.ndarray, v: field_radar.StepRadar, mount: Mounting) -> np.
 
 def test_an_empty_scan_is_negative_information_only_inside_the_volume_it_covered() -> None:
     st = field_radar.FieldRadarState()
-    field_radar.accept(st, [(_scan(10.0, []), POSE)])
+    field_radar.accept(st, [_scan(10.0, [])])
     mount = Mounting()
-    assert field_radar.has_scan_for(st, 10.0) and not field_radar.has_scan_for(st, 10.5)
+    assert not field_radar.ready_for(st, 10.0)  # no pose yet
+    _poses(st)
+    assert field_radar.ready_for(st, 10.0) and not field_radar.ready_for(st, 10.5)
     v = field_radar.select(st, mount, 10.0, POSE.position_enu_m, np.r_[POSE.position_enu_m, 0, 0, 0],
                            np.eye(6), max_age_s=1.0)
     assert v.kind == "empty"
@@ -140,7 +147,8 @@ def test_an_empty_scan_is_negative_information_only_inside_the_volume_it_covered
 
 def test_no_scan_in_the_window_keeps_the_prior_and_counts_the_stale_one() -> None:
     st = field_radar.FieldRadarState()
-    field_radar.accept(st, [(_scan(7.0, [(10.0, 0.1, 0.0)]), POSE)])
+    field_radar.accept(st, [_scan(7.0, [(10.0, 0.1, 0.0)])])
+    _poses(st)
     v = field_radar.select(st, Mounting(), 10.0, POSE.position_enu_m, np.zeros(6), np.eye(6), 1.0)
     assert v.kind == "none" and st.refused == {"scan outside the step window": 1}
     near = np.tile(np.r_[POSE.position_enu_m + 1.0, 0, 0, 0], (5, 1))  # inside R: a paper miss would zero them
@@ -155,7 +163,8 @@ def test_the_return_nearest_the_prior_is_the_measurement_the_rest_is_clutter() -
     y_true = _independent_sensor_return(target, POSE, mount)
     clutter = _independent_sensor_return(POSE.position_enu_m + np.array([-9.0, 3.0, -4.0]), POSE, mount)
     st = field_radar.FieldRadarState()
-    field_radar.accept(st, [(_scan(9.8, [tuple(clutter), tuple(y_true)], a0=-3.1, a1=3.1), POSE)])
+    field_radar.accept(st, [_scan(9.8, [tuple(clutter), tuple(y_true)], a0=-3.1, a1=3.1)])
+    _poses(st)
     v = field_radar.select(st, mount, 10.0, POSE.position_enu_m, np.r_[target, 0, 0, 0], np.eye(6) * 4.0, 1.0)
     assert v.kind == "detected" and v.clutter == 1 and v.ret is not None
     np.testing.assert_allclose(v.ret.target_enu_m, target, atol=1e-9)
