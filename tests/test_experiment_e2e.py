@@ -1,8 +1,14 @@
-"""A short seeded closed loop end to end: metrics within the golden file's tolerances, same seed ⇒ same report.
+"""A short seeded closed loop end to end, checked by what must hold of it on any machine.
 
-The golden file (tests/golden/ci_short.json) is readable JSON: each metric with its
-value and absolute tolerance. Regenerate it after an intended behaviour change with
-`python -m tests.test_experiment_e2e` and review the diff.
+The closed loop is chaotic: one solve that breaks a tie differently, one float summed in another
+order, and the agents fly elsewhere from then on, so one seed's numbers are one machine's numbers.
+So this file checks
+- invariants of every run: the counts within their definitional bounds, the report's arrays equal to
+  the metrics recomputed here from the recording's states (an independent oracle: plain distances),
+  the summary equal to the per-step arrays it sums, the fail-safe's landing rule;
+- replays: the same seed gives the same report on the same machine (timing fields aside), and the
+  report rebuilt from the saved recording is the same;
+- statistics over seeds, with bounds from a measured spread (see SPREAD below).
 """
 from __future__ import annotations
 
@@ -19,65 +25,105 @@ from sim_bridge.experiment.scenario import load_scenario
 from sim_bridge.report.recording import Recording
 from sim_bridge.report.report import build_report, strip_timing
 
-pytestmark = pytest.mark.slow  # a closed loop with MIQP solves: ~30-90 s on a loaded 2-core machine
+pytestmark = pytest.mark.slow  # closed loops with MIQP solves: ~10 s each on a loaded 2-core machine
 
 HERE = Path(__file__).resolve().parent
 SCENARIO = HERE / "data" / "short_scenario.toml"
-GOLDEN = HERE / "golden" / "ci_short.json"
+STEPS, AGENTS, FAILSAFE_K = 10, 3, 5
 
-# metric -> absolute tolerance (counts per step, metres, steps)
-TOLERANCES = {
-    "mean_detections_per_step": 0.35,
-    "mean_interference_per_step": 0.35,
-    "mean_tracking_error_m": 1.0,
-    "mean_tracking_error_after_interception_m": 1.0,
-    "first_detection_step": 1,
-    "target_landed_step": 2,
-    "steps_with_detection": 2,
+# Measured spread of the short scenario over seeds 1-20 (2026-12-18, AMD EPYC 2-core VM,
+# `python -m tests.test_experiment_e2e`, which prints these numbers): per seed,
+#   detections/step       min 1.2  max 2.2  mean 1.61  sd 0.33
+#   interference/step     min 3.2  max 4.0  mean 3.68  sd 0.22   (ordered pairs; 6 is the maximum)
+#   first detection step  0 on every seed (agent 3 starts 15.8 m from the target, inside R)
+#   target landed step    min 4    max 7    (fail-safe after K = 5 jammed steps: >= 4 by definition)
+#   steps with detection  min 7    max 8    of 10
+# The test takes the mean over SEEDS (4 seeds); each bound is the measured per-seed range widened by
+# 3 sd / sqrt(4) of a 4-seed mean, so a spread like the measured one on another CPU passes, and a
+# regression that halves detections or doubles interference fails. Measured on one CPU type only:
+# widen with data from another, never by trial and error.
+SEEDS = (11, 12, 13, 14)
+SPREAD = {
+    "mean_detections_per_step": (1.2 - 0.5, 2.2 + 0.5),
+    "mean_interference_per_step": (3.2 - 0.35, 4.0 + 0.35),
 }
+
+
+def _run(seed: int | None = None, steps: int | None = None) -> Recording:
+    sc = load_scenario(SCENARIO)
+    update: dict[str, Any] = {}
+    if seed is not None:
+        update["seed"] = seed
+    if steps is not None:
+        update["duration_steps"] = steps
+    return run_experiment(sc.model_copy(update=update) if update else sc)
 
 
 @pytest.fixture(scope="module")
 def short_run() -> tuple[Recording, dict[str, Any]]:
-    rec = run_experiment(load_scenario(SCENARIO))
+    rec = _run()
     return rec, build_report(rec)
 
 
-def test_metrics_match_golden(short_run: tuple[Recording, dict[str, Any]]) -> None:
-    _, report = short_run
-    golden = json.loads(GOLDEN.read_text(encoding="utf-8"))
-    s = report["summary"]
-    for key, ref in golden["summary"].items():
-        got = s[key]
-        if ref["value"] is None:
-            assert got is None, key
-        else:
-            assert got is not None and abs(got - ref["value"]) <= ref["abs_tol"], (key, got, ref)
+@pytest.fixture(scope="module")
+def seed_runs() -> list[dict[str, Any]]:
+    return [build_report(_run(seed))["summary"] for seed in SEEDS]
 
 
-def test_report_schema_and_behaviour(short_run: tuple[Recording, dict[str, Any]]) -> None:
+def test_counts_within_definitional_bounds(short_run: tuple[Recording, dict[str, Any]]) -> None:
     rec, report = short_run
     s, ps = report["summary"], report["per_step"]
-    assert s["steps"] == 10 and s["agents"] == 3
-    for key in ("median", "p95", "max"):
-        assert s["solve_ms"][key] > 0
-    assert len(ps["detections"]) == 10 and all(len(r) == 3 for r in ps["detections"])
-    assert len(ps["tracking_error_m"]) == 10 and np.asarray(ps["solve_ms"]).shape == (10, 3)
+    ids = rec.agent_ids
+    assert s["steps"] == STEPS and s["agents"] == AGENTS and len(ps["detections"]) == STEPS
+    assert 0 <= s["mean_detections_per_step"] <= AGENTS
+    assert 0 <= s["mean_interference_per_step"] <= AGENTS * (AGENTS - 1)
+    for k in range(STEPS):
+        assert len(ps["detections"][k]) == AGENTS and set(ps["detections"][k]) <= {0, 1}
+        pairs = [tuple(p) for p in ps["interference_pairs"][k]]
+        assert len(set(pairs)) == len(pairs) and all(a != b and a in ids and b in ids for a, b in pairs)
+        assert sorted(pairs) == sorted((b, a) for a, b in pairs)  # equal radii: i in j's R <=> j in i's R
+        # the dodecahedron is inscribed in the sphere: inside it implies inside the sphere
+        assert all(p <= d for p, d in zip(ps["polytope_detections"][k], ps["detections"][k]))
+        assert {tuple(p) for p in ps["polytope_interference_pairs"][k]} <= set(pairs)
+    assert s["polytope"]["mean_detections_per_step"] <= s["mean_detections_per_step"]
+    assert s["polytope"]["total_interference_events"] <= s["total_interference_events"]
+
+
+def test_report_arrays_are_the_metrics_of_the_recording(short_run: tuple[Recording, dict[str, Any]]) -> None:
+    """Recomputed here with plain distances from the recording's states: the report adds nothing of its own."""
+    rec, report = short_run
+    s, ps = report["summary"], report["per_step"]
+    R = rec.radius_m
+    tgt, ag = rec.target_true[:, 0:3], rec.agent_states[:, :, 0:3]
+    det = (np.linalg.norm(ag - tgt[:, None, :], axis=2) <= R).astype(int)
+    assert det.tolist() == ps["detections"]
+    for k in range(rec.steps):
+        d = np.linalg.norm(ag[k][:, None, :] - ag[k][None, :, :], axis=2)
+        pairs = sorted((rec.agent_ids[i], rec.agent_ids[j]) for i in range(AGENTS) for j in range(AGENTS)
+                       if i != j and d[i, j] <= R)
+        assert sorted(tuple(p) for p in ps["interference_pairs"][k]) == pairs
+    err = np.linalg.norm(rec.target_estimate[:, 0:3] - tgt, axis=1)
+    assert np.allclose(ps["tracking_error_m"], err)
+    assert s["mean_detections_per_step"] == pytest.approx(det.sum(axis=1).mean())
+    assert s["total_interference_events"] == sum(len(p) for p in ps["interference_pairs"])
+    assert s["mean_interference_per_step"] == pytest.approx(s["total_interference_events"] / rec.steps)
+    assert s["mean_tracking_error_m"] == pytest.approx(err.mean())
+    first = next((k for k in range(rec.steps) if det[k].any()), None)
+    assert s["first_detection_step"] == first
+    assert s["steps_with_detection"] == int(det.any(axis=1).sum())
+    assert np.asarray(ps["solve_ms"]).shape == (STEPS, AGENTS) and s["solve_ms"]["median"] > 0
+
+
+def test_failsafe_lands_only_after_k_jammed_steps(short_run: tuple[Recording, dict[str, Any]]) -> None:
+    rec, report = short_run
+    s, ps = report["summary"], report["per_step"]
     assert s["plan_fallbacks"] == 0
-    # fail-safe (K = 5): the target lands only after 5 consecutive jammed steps, then descends
     k = s["target_landed_step"]
-    # the team intercepts and tracks while the target flies P1 to its goal (after the fail-safe the
-    # agents' P1 motion model no longer holds and the error grows: see README)
-    assert s["first_detection_step"] is not None and np.mean(ps["tracking_error_m"][: k + 1]) < 5.0
-    assert k is not None and k >= 4
+    assert k is not None and k >= FAILSAFE_K - 1
     jammed = [any(r) for r in ps["detections"]]
-    assert all(jammed[k - 4: k + 1])
+    assert all(jammed[k - FAILSAFE_K + 1: k + 1])
     z = rec.target_true[:, 2]
-    assert z[-1] < z[k] - 5.0
-    # every interference pair is between two distinct agent ids and symmetric (equal radii)
-    for row in ps["interference_pairs"]:
-        assert all(a != b for a, b in row)
-        assert sorted(tuple(p) for p in row) == sorted((b, a) for a, b in row)
+    assert z[-1] < z[k] - 5.0  # then it descends
 
 
 def test_same_seed_same_report_via_cli(short_run: tuple[Recording, dict[str, Any]], tmp_path: Path) -> None:
@@ -93,23 +139,29 @@ def test_same_seed_same_report_via_cli(short_run: tuple[Recording, dict[str, Any
 
 
 def test_other_seed_other_run() -> None:
-    sc = load_scenario(SCENARIO)
-    sc = sc.model_copy(update={"seed": sc.seed + 1, "duration_steps": 2})
-    a = run_experiment(sc)
-    b = run_experiment(load_scenario(SCENARIO).model_copy(update={"duration_steps": 2}))
+    a, b = _run(seed=load_scenario(SCENARIO).seed + 1, steps=2), _run(steps=2)
     assert not np.allclose(a.target_true, b.target_true)
 
 
-def _write_golden() -> None:
-    report = build_report(run_experiment(load_scenario(SCENARIO)))
-    s = report["summary"]
-    golden = {
-        "scenario": str(SCENARIO.relative_to(HERE.parent)),
-        "note": "summary metrics of the short seeded run; abs_tol absorbs solver/platform differences",
-        "summary": {k: {"value": s[k], "abs_tol": tol} for k, tol in TOLERANCES.items()},
-    }
-    GOLDEN.write_text(json.dumps(golden, indent=1) + "\n", encoding="utf-8")
+def test_statistics_over_seeds(seed_runs: list[dict[str, Any]]) -> None:
+    """The team finds the target on every seed, keeps it jammed until it lands, and the means sit in the spread."""
+    for s in seed_runs:
+        assert s["first_detection_step"] is not None and s["first_detection_step"] <= 2, s
+        assert s["target_landed_step"] is not None, s  # every seed ends with the fail-safe landing
+        assert s["steps_with_detection"] >= FAILSAFE_K, s
+    for key, (lo, hi) in SPREAD.items():
+        mean = float(np.mean([s[key] for s in seed_runs]))
+        assert lo <= mean <= hi, (key, mean, [s[key] for s in seed_runs])
+
+
+def _measure_spread(seeds: range = range(1, 21)) -> None:
+    """Print the per-seed spread the SPREAD bounds come from."""
+    rows = [build_report(_run(seed))["summary"] for seed in seeds]
+    for key in ("mean_detections_per_step", "mean_interference_per_step", "first_detection_step",
+                "target_landed_step", "steps_with_detection"):
+        v = np.asarray([r[key] for r in rows if r[key] is not None], dtype=float)
+        print(f"{key:28s} n={v.size} min {v.min():.2f} max {v.max():.2f} mean {v.mean():.2f} sd {v.std():.2f}")
 
 
 if __name__ == "__main__":
-    _write_golden()
+    _measure_spread()

@@ -77,19 +77,16 @@ def run(args: argparse.Namespace) -> int:
             raise UsageError("usage: trackjam experiment SCENARIO.toml --out DIR")
         from sim_bridge.experiment.runner import run_experiment
         from sim_bridge.experiment.scenario import apply_overrides, read_toml, scenario_from_dict
-        from sim_bridge.report.report import build_report, write_report
 
         raw = apply_overrides(read_toml(args.args[0]), args.set)
         scenario = scenario_from_dict(raw, args.args[0])
         out.mkdir(parents=True, exist_ok=True)
         rec = run_experiment(scenario, progress=_Progress(scenario.mission))
         rec.save(out / "recording.json")
-        report = build_report(rec)
-        write_report(report, out)
-        if not args.no_figures:
-            from sim_bridge.report.figures import write_figures
+        from sim_bridge.report.html import write_run_report
 
-            write_figures(rec, report, out)
+        rec.meta["run"] = {"mode": "in-process experiment" + (f" (--set {' '.join(args.set)})" if args.set else "")}
+        _, report = write_run_report(rec, out, Path(args.args[0]), figures=not args.no_figures)
         s = report["summary"]
         sys.stdout.write(
             f"{s['mission']}: {s['steps']} steps, {s['agents']} agents; first detection step "

@@ -1,8 +1,10 @@
 """Figures of one run, like the paper's Fig. 4 / 5 / 7, drawn from a Recording and its report.
 
-matplotlib with the Agg backend (no display). One colour per agent id in every
-figure (agent 1 blue, 2 turquoise, 3 green as in the paper, then more); the true
-target is gold circles, the fused estimate orange squares.
+matplotlib with the Agg backend (no display). Every figure is written as PNG at print
+resolution (200 dpi) and as SVG. One colour per agent id in every figure, from one
+colour-blind-safe palette (Okabe-Ito: blue, orange, green, purple, sky blue, yellow, then
+greys), none of them black or red: the true target is always black (solid line, filled
+circles) and the fused estimate red (dashed line, open squares), so the two never look alike.
 """
 from __future__ import annotations
 
@@ -19,10 +21,18 @@ from mpl_toolkits.mplot3d.art3d import Poly3DCollection  # noqa: E402
 from companion.core.geometry import dodecahedron_halfspaces, dodecahedron_vertices  # noqa: E402
 from sim_bridge.report.recording import Recording  # noqa: E402
 
-AGENT_COLOURS = ["#1f77b4", "#17becf", "#2ca02c", "#9467bd", "#8c564b", "#e377c2", "#7f7f7f", "#bcbd22", "#d62728"]
-TARGET_TRUE = "#e6b800"
-TARGET_EST = "#ff7f0e"
-DPI = 110
+AGENT_COLOURS = ["#0072B2", "#E69F00", "#009E73", "#CC79A7", "#56B4E9", "#B8A200", "#7f7f7f", "#8c564b", "#404080"]
+TARGET_TRUE = "#000000"
+TARGET_EST = "#D62728"
+GOAL = "#999999"
+DPI = 200
+
+
+def _save(fig: Any, path: Path) -> None:
+    """PNG at DPI and SVG beside it."""
+    fig.savefig(path, dpi=DPI)
+    fig.savefig(path.with_suffix(".svg"))
+    plt.close(fig)
 
 
 def agent_colour(agent_id: int) -> str:
@@ -61,44 +71,45 @@ def _cuboid_faces(lo: np.ndarray, hi: np.ndarray) -> list[np.ndarray]:
 
 
 def plot_trajectories_3d(rec: Recording, path: Path, snapshot_step: int | None = None) -> None:
-    """True/estimated target, agents, the predicted states at one step, dodecahedra at a few steps."""
+    """True/estimated target and agents' paths in 3D; at one step, each agent's dodecahedron and plan."""
     fig = plt.figure(figsize=(9, 7.5))
     ax = fig.add_subplot(projection="3d")
     k_snap = snapshot_step if snapshot_step is not None else min(4, rec.steps - 1)
     for o_lo, o_hi in rec.obstacles:
-        ax.add_collection3d(Poly3DCollection(_cuboid_faces(np.array(o_lo), np.array(o_hi)), facecolor="0.55",
-                                             edgecolor="0.3", alpha=0.35, linewidths=0.5))
+        ax.add_collection3d(Poly3DCollection(_cuboid_faces(np.array(o_lo), np.array(o_hi)), facecolor="0.6",
+                                             edgecolor="0.35", alpha=0.25, linewidths=0.5))
     g_lo, g_hi = rec.goal_m - rec.goal_size_m / 2, rec.goal_m + rec.goal_size_m / 2
-    ax.add_collection3d(Poly3DCollection(_cuboid_faces(g_lo, g_hi), facecolor=TARGET_TRUE, edgecolor=TARGET_TRUE,
-                                         alpha=0.15, linewidths=0.8))
-    snaps = _snapshot_steps(rec.steps)
+    ax.add_collection3d(Poly3DCollection(_cuboid_faces(g_lo, g_hi), facecolor=GOAL, edgecolor=GOAL,
+                                         alpha=0.12, linewidths=0.6))
+    floor = 0.0
     for j, aid in enumerate(rec.agent_ids):
         col = agent_colour(aid)
         p = rec.agent_states[:, j, 0:3]
-        ax.plot(p[:, 0], p[:, 1], p[:, 2], "-", color=col, lw=1.2)
-        ax.scatter(p[:, 0], p[:, 1], p[:, 2], marker="D", s=14, color=col, label=f"agent {aid}")
+        ax.plot(p[:, 0], p[:, 1], p[:, 2], "-", color=col, lw=1.8, label=f"agent {aid}")
+        ax.plot(p[:, 0], p[:, 1], np.full(len(p), floor), "-", color=col, lw=0.6, alpha=0.35)  # shadow on the ground
+        ax.scatter(*p[0], marker="D", s=30, color=col)
+        ax.add_collection3d(Poly3DCollection(dodecahedron_faces(p[k_snap], rec.radius_m), facecolor=col,
+                                             edgecolor=col, alpha=0.08, linewidths=0.4))
         plan = rec.agent_plans[k_snap, j]
-        ax.scatter(plan[:, 0], plan[:, 1], plan[:, 2], marker="D", s=22, facecolors="none", edgecolors=col)
-        for k in snaps:
-            ax.add_collection3d(Poly3DCollection(dodecahedron_faces(p[k], rec.radius_m), facecolor=col,
-                                                 edgecolor=col, alpha=0.06, linewidths=0.3))
+        ax.plot(plan[:, 0], plan[:, 1], plan[:, 2], ":", color=col, lw=1.2)
     xt, xe = rec.target_true[:, 0:3], rec.target_estimate[:, 0:3]
-    ax.plot(xt[:, 0], xt[:, 1], xt[:, 2], "-", color=TARGET_TRUE, lw=1.5)
-    ax.scatter(xt[:, 0], xt[:, 1], xt[:, 2], marker="o", s=18, color=TARGET_TRUE, label="target (true)")
-    ax.scatter(xe[:, 0], xe[:, 1], xe[:, 2], marker="s", s=12, color=TARGET_EST, label="target (estimated)")
+    ax.plot(xt[:, 0], xt[:, 1], xt[:, 2], "-o", color=TARGET_TRUE, lw=1.8, ms=3.5, label="target, true")
+    ax.plot(xt[:, 0], xt[:, 1], np.full(len(xt), floor), "-", color=TARGET_TRUE, lw=0.6, alpha=0.35)
+    ax.plot(xe[:, 0], xe[:, 1], xe[:, 2], "--s", color=TARGET_EST, lw=1.2, ms=3.5, mfc="none", label="target, estimated")
     pr = rec.target_prediction[k_snap]
-    ax.scatter(pr[:, 0], pr[:, 1], pr[:, 2], marker="o", s=26, facecolors="none", edgecolors=TARGET_EST,
-               label=f"predicted target, t={k_snap}")
-    ax.scatter([], [], marker="D", s=22, facecolors="none", edgecolors="k", label=f"agent plans, t={k_snap}")
+    if np.isfinite(pr).any():
+        ax.plot(pr[:, 0], pr[:, 1], pr[:, 2], ":o", color=TARGET_EST, ms=3, mfc="none", lw=1.0,
+                label=f"target, predicted at t = {k_snap}")
+    ax.plot([], [], ":", color="0.3", label=f"agents' plans at t = {k_snap}")
     ax.set_xlabel("x east (m)")
     ax.set_ylabel("y north (m)")
     ax.set_zlabel("z up (m)")
-    ax.set_title(f"{rec.mission}: trajectories, dodecahedra at t = {', '.join(map(str, snaps))}")
+    ax.view_init(elev=28, azim=-62)
+    ax.set_title(f"{rec.mission}: paths in 3D (dodecahedra at t = {k_snap})", fontsize=10)
     _equalise_3d(ax, np.vstack([xt, rec.agent_states[:, :, 0:3].reshape(-1, 3)]))
-    ax.legend(loc="upper left", fontsize=8)
+    ax.legend(loc="upper left", fontsize=8, framealpha=0.9)
     fig.tight_layout()
-    fig.savefig(path, dpi=DPI)
-    plt.close(fig)
+    _save(fig, path)
 
 
 def _equalise_3d(ax: Any, pts: np.ndarray) -> None:
@@ -117,8 +128,8 @@ def plot_top_down(rec: Recording, path: Path) -> None:
         ax.add_patch(plt.Rectangle((o_lo[0], o_lo[1]), o_hi[0] - o_lo[0], o_hi[1] - o_lo[1], color="0.6", alpha=0.5))
     g = rec.goal_m
     gs = rec.goal_size_m
-    ax.add_patch(plt.Rectangle((g[0] - gs[0] / 2, g[1] - gs[1] / 2), gs[0], gs[1], facecolor=TARGET_TRUE,
-                               alpha=0.25, edgecolor=TARGET_TRUE, label="goal region"))
+    ax.add_patch(plt.Rectangle((g[0] - gs[0] / 2, g[1] - gs[1] / 2), gs[0], gs[1], facecolor=GOAL,
+                               alpha=0.25, edgecolor=GOAL, label="goal region"))
     snaps = _snapshot_steps(rec.steps)
     for j, aid in enumerate(rec.agent_ids):
         col = agent_colour(aid)
@@ -128,8 +139,8 @@ def plot_top_down(rec: Recording, path: Path) -> None:
         for k in snaps:
             ax.add_patch(plt.Circle(p[k, 0:2], rec.radius_m, fill=False, color=col, alpha=0.5, lw=0.8, ls="--"))
     xt, xe = rec.target_true, rec.target_estimate
-    ax.plot(xt[:, 0], xt[:, 1], "-o", color=TARGET_TRUE, ms=4, lw=1.5, label="target (true)")
-    ax.plot(xe[:, 0], xe[:, 1], "s", color=TARGET_EST, ms=3, label="target (estimated)")
+    ax.plot(xt[:, 0], xt[:, 1], "-o", color=TARGET_TRUE, ms=3.5, lw=1.6, label="target, true")
+    ax.plot(xe[:, 0], xe[:, 1], "--s", color=TARGET_EST, ms=3.5, lw=1.1, mfc="none", label="target, estimated")
     for k in snaps:
         ax.annotate(f"t={k}", xt[k, 0:2], fontsize=7, xytext=(4, -9), textcoords="offset points")
     ax.set_xlabel("x east (m)")
@@ -140,8 +151,7 @@ def plot_top_down(rec: Recording, path: Path) -> None:
                  fontsize=9)
     ax.legend(loc="best", fontsize=8)
     fig.tight_layout()
-    fig.savefig(path, dpi=DPI)
-    plt.close(fig)
+    _save(fig, path)
 
 
 def plot_events(rec: Recording, report: dict[str, Any], path: Path) -> None:
@@ -189,8 +199,7 @@ def plot_events(rec: Recording, report: dict[str, Any], path: Path) -> None:
     for a in axes:
         a.set_xlim(t[0] - 0.5, t[-1] + 0.5)
     fig.tight_layout()
-    fig.savefig(path, dpi=DPI)
-    plt.close(fig)
+    _save(fig, path)
 
 
 def write_figures(rec: Recording, report: dict[str, Any], out_dir: str | Path) -> list[Path]:
@@ -198,8 +207,8 @@ def write_figures(rec: Recording, report: dict[str, Any], out_dir: str | Path) -
     out = Path(out_dir)
     first = report["summary"].get("first_detection_step")
     snap = min(4 if first is None else max(first, 4), rec.steps - 1)
-    paths = [out / "trajectories_3d.png", out / "top_down.png", out / "events.png"]
-    plot_trajectories_3d(rec, paths[0], snapshot_step=snap)
-    plot_top_down(rec, paths[1])
+    paths = [out / "top_down.png", out / "trajectories_3d.png", out / "events.png"]
+    plot_top_down(rec, paths[0])
+    plot_trajectories_3d(rec, paths[1], snapshot_step=snap)
     plot_events(rec, report, paths[2])
     return paths

@@ -2,8 +2,11 @@
 
 SPEC is one or more actions separated by ';', each ``name:key=value,...``:
 
-* ``kill:agent=2,at=10,restart=5`` — SIGKILL companion 2's process group when the mission clock
-  reaches step 10 and start it again 5 steps later (``restart`` omitted: it stays dead). The run
+Steps count from the end of the warm-up (mission step 0 is the paper's t = 0), as the progress
+lines and the report count them; `chaos.jsonl` also gives the bridge clock's step (`clock_step`).
+
+* ``kill:agent=2,at=10,restart=5`` — SIGKILL companion 2's process group at mission step 10 and
+  start it again 5 steps later (``restart`` omitted: it stays dead). The run
   goes on: a killed companion is not a failed run.
 * ``heartbeat:agent=1,at=8,for=4`` — the bridge silences vehicle 1's HEARTBEAT for 4 steps.
 * ``deny:agent=1,at=8,for=4`` — vehicle 1 denies every command for 4 steps.

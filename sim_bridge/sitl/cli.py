@@ -2,12 +2,15 @@
 from __future__ import annotations
 
 import argparse
+import json
 from pathlib import Path
+from typing import Any
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("scenario", help="scenario TOML (the experiments' format, plus optional [sitl] and [safety])")
-    p.add_argument("--out", required=True, help="run directory (created)")
+    p.add_argument("--out", required=True, help="run directory (created; one holding a previous run is refused)")
+    p.add_argument("--force", action="store_true", help="replace the previous run in --out")
     p.add_argument("--realtime", action="store_true", help="wall-clock instead of lock-step")
     p.add_argument("--timeout", type=float, default=600.0, help="wall-time limit of the whole run (s)")
     p.add_argument("--chaos", default="", help="faults on the mission clock, e.g. 'kill:agent=2,at=10,restart=5' "
@@ -35,40 +38,84 @@ def run(args: argparse.Namespace) -> int:
             parse_impair(args.impair, np.random.default_rng(0))  # checked before anything starts
     except (ChaosSpecError, ImpairSpecError) as exc:
         raise UsageError(str(exc)) from exc
-    from sim_bridge.sitl.outdir import OutputDirError, check_output_dir
+    from sim_bridge.sitl.outdir import OutputDirError, check_output_dir, refuse_or_clear_previous_run
     from sim_bridge.sitl.plan import load
+    from sim_bridge.sitl.ports import PortInUseError, check_ports, sitl_needs
 
     out = Path(args.out)
     try:
-        _, sitl, _, _ = load(args.scenario)
+        sc, sitl, _, _ = load(args.scenario)
+        refuse_or_clear_previous_run(out, args.force)
         check_output_dir(out, sitl.min_free_mb)
-    except (ScenarioFileError, OutputDirError) as exc:
+        if not sitl.netns and not args.impair:
+            check_ports(sitl_needs(sitl.zenoh_port_base, sitl.mavlink_port_base, [a.id for a in sc.agents],
+                                   sitl.console_port if args.console else None))
+    except (ScenarioFileError, OutputDirError, PortInUseError) as exc:
         raise UsageError(str(exc)) from exc
+    code = 0
     try:
         rec = run_sitl(args.scenario, out, realtime=args.realtime, timeout_s=args.timeout, console=args.console,
                        chaos=args.chaos, impair=args.impair)
     except (ScenarioFileError, ChaosSpecError, ImpairSpecError) as exc:
         raise UsageError(str(exc)) from exc
     except SitlError as exc:
-        print(f"trackjam sitl: {exc}")
-        return 1
-    path = build_all(rec, out)
-    print(f"report: {path}")
-    return 0
+        print(f"trackjam sitl: {exc}", flush=True)
+        rec, code = out / "recording.mcap", 1
+    except KeyboardInterrupt:
+        rec, code = out / "recording.mcap", 130
+    return _report_after_run(rec, out, code)
 
 
-def build_all(recording: Path, out_dir: Path) -> Path:
-    from sim_bridge.report.figures import write_figures
-    from sim_bridge.report.report import build_report, write_report
+def _report_after_run(rec: Path, out: Path, code: int) -> int:
+    """The report from whatever was recorded; after a failed or interrupted run it says so."""
+    try:
+        path, report = build_all(rec, out)
+    except (ValueError, OSError) as exc:
+        print(f"no report: {exc}; the run directory is {out} (rebuild later: trackjam report {rec})", flush=True)
+        return code or 1
+    print(summary_text(report), flush=True)
+    if code:
+        print(f"the run did not complete: this report covers the {report['summary']['steps']} steps recorded", flush=True)
+    print(f"report: {path}", flush=True)
+    return code
+
+
+def summary_text(report: dict[str, Any]) -> str:
+    """The closing summary, in the words of `trackjam experiment`'s."""
+    s = report["summary"]
+    meta = s.get("meta", {})
+    run = meta.get("run", {})
+
+    def num(v: float | None, fmt: str = ".2f") -> str:
+        return "-" if v is None else format(v, fmt)
+
+    solve = s.get("solve_ms") or {}
+    landed = s.get("target_landed_step")
+    lines = [
+        f"{s['mission']}: {run.get('mode', 'SITL')}, {s['steps']} steps after {run.get('warmup_steps', '?')} warm-up steps, "
+        f"{s['agents']} agents" + (f", {run['wall_s']:.1f} s wall" if "wall_s" in run else "")
+        + (f"; ended: {run['end_reason']}" if "end_reason" in run else ""),
+        f"  first detection step {s['first_detection_step'] if s['first_detection_step'] is not None else 'never'}; "
+        f"detections/step {num(s['mean_detections_per_step'])}; interference/step {num(s['mean_interference_per_step'])} "
+        f"({s['total_interference_events']} events; polytope {s['polytope']['total_interference_events']}); "
+        f"tracking error {num(s['mean_tracking_error_m'])} m (after interception "
+        f"{num(s['mean_tracking_error_after_interception_m'])} m); P3 solve ms median {num(solve.get('median'), '.0f')} "
+        f"p95 {num(solve.get('p95'), '.0f')}" + (f"; target landed at step {landed}" if landed is not None else ""),
+    ]
+    return "\n".join(lines)
+
+
+def build_all(recording: Path, out_dir: Path) -> tuple[Path, dict[str, Any]]:
+    """report.json, the figures and report.html from a SITL recording (and the run's run.json when present)."""
+    from sim_bridge.report.html import write_run_report
     from sim_bridge.sitl.from_recording import recording_from_mcap
-    from sim_bridge.sitl.report_html import write_html
 
     rec = recording_from_mcap(recording)
-    report = build_report(rec)
-    write_report(report, out_dir)
-    figs = write_figures(rec, report, out_dir)
-    configs = [out_dir / "scenario.toml"]
-    return write_html(report, [Path(f) for f in figs], configs, out_dir)
+    run_file = Path(recording).parent / "run.json"
+    if run_file.is_file():
+        rec.meta["run"] = json.loads(run_file.read_text(encoding="utf-8"))
+    scenario = Path(recording).parent / "scenario.toml"
+    return write_run_report(rec, out_dir, scenario_file=scenario if scenario.is_file() else None)
 
 
 def add_report_arguments(p: argparse.ArgumentParser) -> None:
@@ -85,8 +132,9 @@ def run_report(args: argparse.Namespace) -> int:
     out = Path(args.out) if args.out else rec.parent
     out.mkdir(parents=True, exist_ok=True)
     try:
-        path = build_all(rec, out)
+        path, report = build_all(rec, out)
     except ValueError as exc:
         raise UsageError(str(exc)) from exc
+    print(summary_text(report))
     print(f"report: {path}")
     return 0

@@ -31,19 +31,28 @@ def recording_from_mcap(path: str | Path) -> Recording:
     estimates: dict[int, dict[int, schema.Estimate]] = {}
     plans: dict[int, dict[int, schema.Plan]] = {}
     bad = 0
+    events: list[dict[str, Any]] = []
+    clock = -1
+    final_step: int | None = None  # the closing tick marks the end time; no step is run at it
     for key, _t, data in read_messages(path):
         try:
             msg = schema.decode_from(key, data)
         except schema.SchemaError:
             bad += 1
             continue
-        if isinstance(msg, schema.SimTruth):
+        if isinstance(msg, schema.SimClock):
+            clock = msg.step
+            if msg.final:
+                final_step = msg.step
+        elif isinstance(msg, schema.Event):
+            _keep_event(events, msg, clock, start_step)
+        elif isinstance(msg, schema.SimTruth):
             truth[msg.step] = msg
         elif isinstance(msg, schema.Estimate) and msg.sender_agent_id is not None:
             estimates.setdefault(msg.step, {})[msg.sender_agent_id] = msg
         elif isinstance(msg, schema.Plan) and msg.sender_agent_id is not None:
             plans.setdefault(msg.step, {})[msg.sender_agent_id] = msg
-    steps = sorted(k for k in truth if k >= start_step)
+    steps = sorted(k for k in truth if k >= start_step and (final_step is None or k < final_step))
     landed_at = next((k for k in steps if truth[k].target_landed), None)
     if landed_at is not None:
         steps = [k for k in steps if k <= landed_at]  # the run ends when the target is down
@@ -84,6 +93,8 @@ def recording_from_mcap(path: str | Path) -> Recording:
             rec_solve[r, j] = p.solve_time_s
             row.append(p.solve_status if p.solve_status in ("optimal", "time_limit") else f"fallback:{p.solve_status}")
         statuses.append(row)
+    events += _chaos_events(Path(path).parent / "chaos.jsonl", start_step)
+    events = [e for e in events if e["step"] <= len(steps) - 1]
     if bad:
         log.warning("%s: %d undecodable messages skipped", path, bad)
     return Recording(
@@ -95,5 +106,41 @@ def recording_from_mcap(path: str | Path) -> Recording:
         target_prediction=np.full((K, T, 3), np.nan), agent_states=rec_agents, agent_plans=rec_plans,
         plan_status=statuses, solve_time_s=rec_solve, target_landed_step=landed,
         meta={"source": "sitl", "recording": str(path), "first_sim_step": start_step, "skipped_messages": bad,
-              **{k: v for k, v in info.items() if k in ("flavours", "realtime", "seed")}},
+              "events": events,
+              **{k: v for k, v in info.items() if k in ("flavours", "realtime", "seed", "description", "weights", "backend",
+                                                       "agent_goal", "particles")}},
     )
+
+
+def _keep_event(events: list[dict[str, Any]], ev: schema.Event, clock: int, start_step: int) -> None:
+    """Holds, faults, operator commands and errors go into the timeline; routine info (detections, engage steps) does not."""
+    if ev.severity == "info" and (ev.category != "safety" or ev.text.startswith("engage")):
+        return
+    step = (ev.step if ev.step is not None else clock) - start_step
+    if step < 0 and ev.severity not in ("error", "critical"):
+        return  # the warm-up's engage chatter
+    row = {"step": max(step, 0), "source": f"agent {ev.sender}", "text": ev.text, "severity": ev.severity}
+    if events and all(events[-1][k] == row[k] for k in ("source", "text")):
+        return  # the same thing again
+    events.append(row)
+
+
+def _chaos_events(path: Path, start_step: int) -> list[dict[str, Any]]:
+    """The faults `trackjam sitl --chaos` injected (chaos.jsonl beside the recording)."""
+    if not path.is_file():
+        return []
+    out = []
+    for line in path.read_text(encoding="utf-8").splitlines():
+        try:
+            c = json.loads(line)
+        except json.JSONDecodeError:
+            continue
+        step = c.get("clock_step", c.get("step", 0) + start_step) - start_step
+        what = {"kill": "companion killed (SIGKILL)", "start": "companion restarted"}.get(c.get("kind"), "")
+        if not what:
+            off = c.get("heartbeat", True) and not c.get("deny_commands", False)
+            what = "vehicle faults cleared" if off else ", ".join(
+                w for w, on in (("heartbeat silenced", not c.get("heartbeat", True)),
+                                ("commands denied", c.get("deny_commands", False))) if on)
+        out.append({"step": max(step, 0), "source": f"chaos, agent {c.get('agent')}", "text": what, "severity": "warning"})
+    return out

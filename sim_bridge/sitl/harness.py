@@ -72,19 +72,44 @@ class Part:
 
 
 @dataclass
-class Progress:
-    """Live metrics from the wire (what the progress line prints)."""
+class StepView:
+    """What one finished step looked like on the wire (one progress line)."""
 
-    step: int = -1
-    sim_time: float = 0.0
-    detections: int = 0
+    clock_step: int
+    sim_time: float
+    jamming: int = 0
     interference: int = 0
     tracking_error: float | None = None
     target_landed: bool = False
+    notes: list[str] = field(default_factory=list)
+
+
+@dataclass
+class Progress:
+    """Live metrics from the wire, one `StepView` per finished step (what the progress lines print).
+
+    Step k is finished once the clock of step k+1 is out (lock-step: every live companion reported
+    step k; real time: its Δt is over) and every agent's estimate of step k is in, then fused once.
+    `on_sample` runs on zenoh's threads; the harness takes finished steps with `take`.
+    """
+
+    n_agents: int = 1
+    dt: float = 1.0
+    step: int = -1
+    done: int = -1
     final: bool = False
+    target_landed_at: int | None = None
+    first_wall: float | None = None
+    wall: dict[int, float] = field(default_factory=dict)
     truth: dict[int, np.ndarray] = field(default_factory=dict)
+    landed: dict[int, bool] = field(default_factory=dict)
+    jam: dict[int, tuple[int, int]] = field(default_factory=dict)
     estimates: dict[int, dict[int, tuple[np.ndarray, np.ndarray]]] = field(default_factory=dict)
+    notes: dict[int, list[str]] = field(default_factory=dict)
+    finished: list[StepView] = field(default_factory=list)
+    times: dict[int, float] = field(default_factory=dict)
     lock: threading.Lock = field(default_factory=threading.Lock)
+    news: threading.Event = field(default_factory=threading.Event)
 
     def on_sample(self, sample: Any) -> None:
         try:
@@ -92,24 +117,134 @@ class Progress:
         except schema.SchemaError:
             return
         with self.lock:
-            if isinstance(msg, schema.SimClock):
-                self.step, self.sim_time, self.final = msg.step, msg.sim_time_s, msg.final
-                done = msg.step - 1  # every estimate of the last step is in: fuse once per step, not per estimate
-                if done in self.estimates and done in self.truth:
-                    fused = pipeline.fuse(self.estimates[done])
-                    self.tracking_error = float(np.linalg.norm(fused[0][0:3] - self.truth[done][0:3]))
-            elif isinstance(msg, schema.SimTruthEvents):
-                self.detections, self.interference = len(msg.jamming), len(msg.interference)
-            elif isinstance(msg, schema.SimTruth):
-                self.truth[msg.step] = np.asarray(msg.target_state_enu)
-                self.target_landed = msg.target_landed
-            elif isinstance(msg, schema.Estimate) and msg.sender_agent_id is not None:
-                self.estimates.setdefault(msg.step, {})[msg.sender_agent_id] = (np.asarray(msg.mean_enu),
-                                                                                np.asarray(msg.covariance_enu))
-                for k in [k for k in self.estimates if k < msg.step - 2]:
-                    del self.estimates[k]
-                for k in [k for k in self.truth if k < msg.step - 2]:
-                    del self.truth[k]
+            self._take(msg)
+        self.news.set()
+
+    def _take(self, msg: Any) -> None:
+        if isinstance(msg, schema.SimClock):
+            if msg.step <= self.step:
+                return
+            self.step, self.final = msg.step, msg.final
+            self.times[msg.step] = msg.sim_time_s
+            if self.first_wall is None:
+                self.first_wall = time.monotonic()
+            self.wall[msg.step] = time.monotonic()
+            self._finish_ready()
+        elif isinstance(msg, schema.SimTruthEvents):
+            self.jam[msg.step] = (len(msg.jamming), len(msg.interference))
+        elif isinstance(msg, schema.SimTruth):
+            self.truth[msg.step] = np.asarray(msg.target_state_enu)
+            self.landed[msg.step] = msg.target_landed
+            if msg.target_landed and self.target_landed_at is None:
+                self.target_landed_at = msg.step
+        elif isinstance(msg, schema.Estimate) and msg.sender_agent_id is not None:
+            self.estimates.setdefault(msg.step, {})[msg.sender_agent_id] = (np.asarray(msg.mean_enu),
+                                                                            np.asarray(msg.covariance_enu))
+            self._finish_ready()
+        elif isinstance(msg, schema.Event) and _worth_a_note(msg):
+            at = msg.step if msg.step is not None and msg.step >= self.step - 1 else max(self.step, 0)
+            self.notes.setdefault(at, []).append(f"agent {msg.sender}: {msg.text}")
+
+    def _finish_ready(self) -> None:
+        """Finish every step whose successor's clock is out and whose estimates are all in (or two clocks later:
+        estimates come over other links than the clock, so one may trail it)."""
+        while self.done + 1 < self.step:
+            k = self.done + 1
+            if len(self.estimates.get(k, {})) < self.n_agents and k + 2 > self.step:
+                return
+            self._finish(k)
+
+    def flush(self) -> None:
+        """Finish what is left (the run is over): up to the landing step, or the current step."""
+        with self.lock:
+            last = self.step - 1 if self.final else self.step  # the final tick marks the end; no step runs at it
+            if self.target_landed_at is not None:
+                last = min(last, self.target_landed_at)
+            while self.done < last:
+                self._finish(self.done + 1)
+
+    def speed(self) -> float | None:
+        """Simulated seconds per wall second since the first clock tick."""
+        with self.lock:
+            if self.first_wall is None or self.done < 0:
+                return None
+            wall = self.wall.get(self.done + 1, time.monotonic()) - self.first_wall
+            return (self.done + 1) * self.dt / wall if wall > 0 and self.step > 0 else None
+
+    def _finish(self, k: int) -> None:
+        self.done = k
+        err = None
+        if k in self.estimates and k in self.truth:
+            fused = pipeline.fuse(self.estimates[k])
+            err = float(np.linalg.norm(fused[0][0:3] - self.truth[k][0:3]))
+        jam, inter = self.jam.get(k, (0, 0))
+        self.finished.append(StepView(k, self.times.get(k, 0.0), jam, inter, err, self.landed.get(k, False),
+                                      self.notes.pop(k, [])))
+        for store in (self.estimates, self.truth, self.jam, self.landed, self.times):
+            for old in [s for s in store if s <= k]:
+                del store[old]
+
+    def note(self, text: str) -> None:
+        """A harness note (a chaos action) on the current step's line."""
+        with self.lock:
+            self.notes.setdefault(max(self.step, 0), []).append(text)
+
+    def take(self) -> list[StepView]:
+        with self.lock:
+            out, self.finished = self.finished, []
+        return out
+
+
+
+def _worth_a_note(ev: Any) -> bool:
+    """Holds, faults, operator commands and errors make the progress line; routine info does not."""
+    if ev.severity in ("warning", "error", "critical"):
+        return True
+    return ev.category == "safety" and "engage" not in ev.text and not ev.text.endswith(": tracking")
+
+
+class ProgressPrinter:
+    """One line per step, or one bar redrawn in place when the stream is a terminal (notes stay above it)."""
+
+    def __init__(self, stream: TextIO | None, warm_steps: int, mission_steps: int, dt: float) -> None:
+        self.stream = stream
+        self.dt = dt
+        self.tty = stream is not None and stream.isatty()
+        self.warm, self.total = warm_steps, mission_steps
+        self._bar = False
+
+    def _write(self, text: str) -> None:
+        if self.stream is None:
+            return
+        try:
+            self.stream.write(text)
+            self.stream.flush()
+        except (BrokenPipeError, ValueError):
+            self.stream = None
+
+    def line(self, text: str) -> None:
+        """A line that stays (notes, the end reason)."""
+        self._write(("\r\033[K" if self._bar else "") + text + "\n")
+        self._bar = False
+
+    def step(self, v: StepView, speed: float | None) -> None:
+        k = v.clock_step - self.warm
+        pace = "" if speed is None else f"  x{speed:4.1f} real time"
+        if k < 0:
+            text = f"warm-up {k + self.warm + 1:3d}/{self.warm}{pace}"
+        else:
+            err = "-" if v.tracking_error is None else f"{v.tracking_error:5.1f} m"
+            text = (f"step {k:4d}/{self.total}  t={k * self.dt:6.1f} s{pace}  jamming {v.jamming}  "
+                    f"interference {v.interference}  tracking error {err}" + ("  target landed" if v.target_landed else ""))
+        if self.tty:
+            done = min(max(k + 1, 0), self.total)
+            bar = "#" * int(20 * done / max(self.total, 1))
+            for n in v.notes:
+                self.line(f"  step {k}: {n}")
+            self._write(f"\r\033[K[{bar:20s}] {text}")
+            self._bar = True
+        else:
+            self._write(text + "".join(f"  | {n}" for n in v.notes) + "\n")
 
 
 def _die_with_parent() -> None:
@@ -171,9 +306,12 @@ def run_sitl(scenario: str | Path, out_dir: str | Path, *, realtime: bool = Fals
             progress_stream.write(f"console: http://127.0.0.1:{plan.sitl.console_port}/\n")
     from companion.zenoh_io import open_session
 
-    progress = Progress()
+    warm = int(round(plan.sitl.warmup_s / plan.scenario.dt_s))
+    progress = Progress(n_agents=len(plan.agent_files), dt=plan.scenario.dt_s)
+    printer = ProgressPrinter(progress_stream, warm, plan.scenario.duration_steps, plan.scenario.dt_s)
     session = None
     wall0 = time.monotonic()
+    end = RunEnd("stopped before the first step", ok=False)
     try:
         if plan.netns is not None:
             try:
@@ -192,44 +330,25 @@ def run_sitl(scenario: str | Path, out_dir: str | Path, *, realtime: bool = Fals
                 time.sleep(0.3)  # let it bind its Zenoh endpoint before the others connect
         session = open_session([], [plan.bridge_endpoint], tls_dir=plan.sitl.tls_dir or None, tls_name="console",
                                mission=plan.scenario.mission)
-        # only what the progress line needs: every extra key is one more copy of it for each publisher to send
+        # only what the progress lines need: every extra key is one more copy of it for each publisher to send
         m = plan.scenario.mission
         subs = [session.declare_subscriber(k, progress.on_sample)
-                for k in (schema.keys.sim_clock(m), schema.keys.sim_truth_all(m), schema.keys.agent_all(m, "estimate"))]
-        last_step = -2
-        tty = progress_stream is not None and progress_stream.isatty()
-        while True:
-            time.sleep(0.2)
-            if chaos_plan.actions:
-                _apply_chaos(chaos_plan, progress.step, parts, env, session, plan, out / "chaos.jsonl")
-            killed = {f"companion{a}" for a in chaos_plan.killed()}
-            for p in parts:
-                if p.name != "bridge" and p.name not in killed and not p.alive():
-                    raise SitlError(f"{p.name} exited with code {p.proc.returncode if p.proc else '?'}:\n{p.tail()}")
-            if not bridge.alive():
-                if bridge.proc is not None and bridge.proc.returncode != 0:
-                    raise SitlError(f"bridge exited with code {bridge.proc.returncode}:\n{bridge.tail()}")
-                break
-            if progress.target_landed:
-                time.sleep(1.0)  # let the recorder take the last truth and estimates
-                break  # mission accomplished: the target's fail-safe put it down
-            wall = time.monotonic() - wall0
-            if wall > timeout_s:
-                raise SitlError(f"run exceeded its {timeout_s:.0f} s timeout at step {progress.step}")
-            if progress_stream is not None and progress.step != last_step and (tty or progress.step >= 0):
-                last_step = progress.step
-                with progress.lock:
-                    err = "-" if progress.tracking_error is None else f"{progress.tracking_error:5.1f} m"
-                    progress_stream.write(
-                        ("\r" if tty else "") + f"step {progress.step:4d}  t={progress.sim_time:6.1f} s  x{progress.sim_time / max(wall, 1e-9):4.1f} "
-                        f"real time  detections {progress.detections}  interference {progress.interference}  "
-                        f"tracking error {err}{'  target landed' if progress.target_landed else ''}   " + ("" if tty else "\n"))
-                    progress_stream.flush()
+                for k in (schema.keys.sim_clock(m), schema.keys.sim_truth_all(m), schema.keys.agent_all(m, "estimate"),
+                          schema.keys.agent_all(m, "event"), schema.keys.agent_all(m, "status"))]
+        end = _supervise(plan, parts, bridge, progress, printer, chaos_plan, env, session, out, wall0, timeout_s, warm)
         for sub in subs:
             sub.undeclare()
+    except KeyboardInterrupt:
+        end = RunEnd(f"interrupted (Ctrl-C) at {_at(progress.step, warm)}", ok=False, interrupted=True)
+        raise
+    except SitlError as exc:
+        end = RunEnd(str(exc).splitlines()[0], ok=False)
+        raise
     finally:
-        if progress_stream is not None:
-            progress_stream.write("\n")
+        progress.flush()
+        for v in progress.take():
+            printer.step(v, progress.speed())
+        printer.line(f"end: {end.reason}")
         if session is not None:
             session.close()
         _stop_all(parts)
@@ -238,7 +357,79 @@ def run_sitl(scenario: str | Path, out_dir: str | Path, *, realtime: bool = Fals
         if links is not None:
             (out / "links.json").write_text(json.dumps(links.summary(), indent=1))
             links.__exit__()
+        end.write(out / "run.json", mode="SITL real time" if realtime else "SITL lock-step",
+                  wall_s=time.monotonic() - wall0, last_clock_step=progress.step, warmup_steps=warm)
     return rec_path
+
+
+@dataclass
+class RunEnd:
+    """Why a run ended, kept in the run directory (`run.json`) so the report can say it."""
+
+    reason: str
+    ok: bool = True
+    interrupted: bool = False
+
+    def write(self, path: Path, **extra: Any) -> None:
+        try:
+            path.write_text(json.dumps({"end_reason": self.reason, "completed": self.ok, **extra}, indent=1) + "\n")
+        except OSError as exc:
+            log.warning("cannot write %s: %s", path, exc)
+
+
+def _at(clock_step: int, warm: int) -> str:
+    if clock_step < 0:
+        return "start-up"
+    return f"warm-up step {clock_step + 1}/{warm}" if clock_step < warm else f"step {clock_step - warm}"
+
+
+def _died(p: Part) -> str:
+    code = p.proc.returncode if p.proc is not None else None
+    if code is not None and code < 0:
+        try:
+            how = f"was killed by {signal.Signals(-code).name}"
+        except ValueError:
+            how = f"was killed by signal {-code}"
+    else:
+        how = f"exited with code {code}"
+    return f"{p.name} {how}; last lines of {p.log_path}:\n{p.tail()}"
+
+
+def _supervise(plan: RunPlan, parts: list[Part], bridge: Part, progress: Progress, printer: ProgressPrinter,
+               chaos_plan: Any, env: dict[str, str], session: Any, out: Path, wall0: float, timeout_s: float,
+               warm: int) -> RunEnd:
+    """Print each finished step, apply chaos on the mission clock, watch the parts; returns why the run ended."""
+    while True:
+        progress.news.wait(0.2)
+        progress.news.clear()
+        for v in progress.take():
+            printer.step(v, progress.speed())
+        if chaos_plan.actions and progress.step >= 0:
+            for text in _apply_chaos(chaos_plan, progress.step - warm, progress.step, parts, env, session, plan,
+                                     out / "chaos.jsonl"):
+                progress.note(text)
+        killed = {f"companion{a}" for a in chaos_plan.killed()}
+        for p in parts:
+            if p.name != "bridge" and p.name not in killed and not p.alive():
+                raise SitlError(_died(p))
+        if not bridge.alive():
+            if bridge.proc is not None and bridge.proc.returncode != 0:
+                raise SitlError(_died(bridge))
+            return RunEnd(f"duration reached: {plan.scenario.duration_steps} steps after {warm} warm-up steps")
+        if progress.target_landed_at is not None:
+            # mission accomplished: the target's fail-safe put it down. Stop the clock first, so the bridge ends
+            # on this step (its last clock tick marks the end) and the recorder gets everything up to it
+            landed = progress.target_landed_at
+            bridge.signal_group(signal.SIGTERM)
+            try:
+                if bridge.proc is not None:
+                    bridge.proc.wait(10.0)
+            except subprocess.TimeoutExpired:
+                pass
+            time.sleep(0.3)
+            return RunEnd(f"target landed at step {landed - warm} (its fail-safe after being jammed)")
+        if time.monotonic() - wall0 > timeout_s:
+            raise SitlError(f"run exceeded its --timeout of {timeout_s:.0f} s at {_at(progress.step, warm)}")
 
 
 def _impaired_links(plan: RunPlan, spec: str) -> ImpairedLinks:
@@ -260,26 +451,33 @@ def _impaired_links(plan: RunPlan, spec: str) -> ImpairedLinks:
                          prefix=f"tjimp{os.getpid() % 100000}-")
 
 
-def _apply_chaos(chaos: Any, step: int, parts: list[Part], env: dict[str, str], session: Any, plan: RunPlan,
-                 record: Path) -> None:
+def _apply_chaos(chaos: Any, step: int, clock_step: int, parts: list[Part], env: dict[str, str], session: Any,
+                 plan: RunPlan, record: Path) -> list[str]:
+    """Do what the chaos plan says is due at mission step `step`; returns one note per action for the progress line."""
     from sim_bridge.fault_injection import fault_message
 
     by_name = {p.name: p for p in parts}
+    notes = []
     for d in chaos.due(step):
         part = by_name[f"companion{d.agent}"]
         if d.kind == "kill":
             part.signal_group(signal.SIGKILL)
             if part.proc is not None:
                 part.proc.wait(5.0)
+            notes.append(f"fault: companion {d.agent} killed (SIGKILL)")
         elif d.kind == "start":
             part.start(env, append=True)
+            notes.append(f"fault: companion {d.agent} restarted")
         else:
             session.put(schema.keys.sim_fault(plan.scenario.mission, d.agent),
                         fault_message(d.agent, heartbeat=d.heartbeat, deny_commands=d.deny_commands))
-        log.warning("chaos at step %d: %s", step, d)
+            what = [w for w, on in (("heartbeat silenced", not d.heartbeat), ("commands denied", d.deny_commands)) if on]
+            notes.append(f"fault: vehicle {d.agent} {', '.join(what) if what else 'back to normal'}")
+        log.info("chaos at step %d: %s", step, d)
         with record.open("a", encoding="utf-8") as f:
-            f.write(json.dumps({"step": step, "wall": time.time(), "kind": d.kind, "agent": d.agent,
-                                "heartbeat": d.heartbeat, "deny_commands": d.deny_commands}) + "\n")
+            f.write(json.dumps({"step": step, "clock_step": clock_step, "wall": time.time(), "kind": d.kind,
+                                "agent": d.agent, "heartbeat": d.heartbeat, "deny_commands": d.deny_commands}) + "\n")
+    return notes
 
 
 def _stop_all(parts: list[Part], grace_s: float = 5.0) -> None:
@@ -310,4 +508,15 @@ def _scenario_info(plan: RunPlan, realtime: bool) -> dict[str, Any]:
         "goal_size_m": list(sc.target.goal_size_m), "area_min_m": list(sc.area.min), "area_max_m": list(sc.area.max),
         "obstacles": [[list(o.min), list(o.max)] for o in sc.obstacles], "start_s": plan.sitl.warmup_s,
         "flavours": plan.sitl.flavours or ["px4"] * len(sc.agents), "realtime": realtime, "seed": sc.seed,
+        "description": getattr(sc, "description", "") or "",
+        "weights": _plain(getattr(getattr(sc, "planner", None), "weights", None)),
+        "backend": _plain(getattr(sc.planner, "backend", None)), "agent_goal": _plain(getattr(sc.planner, "agent_goal", None)),
+        "particles": _plain(getattr(getattr(sc, "estimation", None), "particles", None)),
     }
+
+
+def _plain(v: Any) -> Any:
+    """A model or enum value as JSON-able plain data (the recording's metadata is JSON)."""
+    if hasattr(v, "model_dump"):
+        return v.model_dump(mode="json")
+    return getattr(v, "value", v)

@@ -30,3 +30,33 @@ def check_output_dir(out: Path, min_free_mb: float) -> None:
     if free_mb < min_free_mb:
         raise OutputDirError(f"output directory {out} has {free_mb:.1f} MB free, "
                              f"less than [sitl] min_free_mb = {min_free_mb:g} MB")
+
+
+# what `trackjam sitl` writes into a run directory: a directory holding one of the first three holds a run
+RUN_MARKERS = ("recording.mcap", "report.json", "run.json")
+RUN_FILES = ("recording.mcap", "report.json", "report.html", "run.json", "scenario.toml", "chaos.jsonl", "links.json",
+             "gcs.toml", "recording.json")
+RUN_GLOBS = ("*.png", "*.svg")
+
+
+def previous_run(out: Path) -> str | None:
+    """The marker file of a run already in `out`, if any."""
+    return next((m for m in RUN_MARKERS if (out / m).exists()), None)
+
+
+def refuse_or_clear_previous_run(out: Path, force: bool) -> None:
+    """An existing run is kept unless `force`; with it, what trackjam wrote there goes (nothing else is touched)."""
+    marker = previous_run(out) if out.is_dir() else None
+    if marker is None:
+        return
+    if not force:
+        raise OutputDirError(f"output directory {out} holds a previous run ({marker}): "
+                             f"choose another --out, or add --force to replace it")
+    for name in RUN_FILES:
+        (out / name).unlink(missing_ok=True)
+    for pattern in RUN_GLOBS:
+        for f in out.glob(pattern):
+            f.unlink()
+    for sub in SUBDIRS:
+        if (out / sub).is_dir():
+            shutil.rmtree(out / sub)

@@ -71,8 +71,8 @@ def test_kill_minus_9_one_of_five_and_restart(tmp_path: Path) -> None:
                           capture_output=True, text=True, cwd=ROOT, timeout=450)
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-3000:]
     chaos = [json.loads(line) for line in (run / "chaos.jsonl").read_text().splitlines()]
-    kill_step = next(c["step"] for c in chaos if c["kind"] == "kill")
-    start_step = next(c["step"] for c in chaos if c["kind"] == "start")
+    kill_step = next(c["clock_step"] for c in chaos if c["kind"] == "kill")  # the recording counts clock steps
+    start_step = next(c["clock_step"] for c in chaos if c["kind"] == "start")
     done, modes, left, victim_msgs = _read_run(run)
     survivors = [i for i in range(1, N + 1) if i != VICTIM]
     # the steps every survivor was in the team for: from the first step all of them finished to the last one
