@@ -35,7 +35,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for name, (module, help_text) in SUBCOMMANDS.items():
         p = sub.add_parser(name, help=help_text)
-        p.set_defaults(_module=module)
+        p.set_defaults(_module=module, _command=name)
         _module_add_arguments(module, p)
     return parser
 
@@ -53,10 +53,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         return int(mod.run(args) or 0)
     except UsageError as exc:
-        print(f"trackjam {args.command}: error: {exc}", file=sys.stderr)
+        # `args.command` may be a subcommand's own positional (gcs cmd's "hold"): label by the subcommand's name
+        action = getattr(args, "gcs_action", None)
+        print(f"trackjam {args._command}{' ' + action if action else ''}: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         return 130
+    except BrokenPipeError:  # `trackjam plan ... | head`: the reader left; nothing to say, no traceback
+        import os
+
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 141
 
 
 if __name__ == "__main__":

@@ -73,6 +73,9 @@ def _get(d: dict[str, Any], *path: str) -> Any:
     return d
 
 
+GOALS = {"target_prediction": "the target's predicted position at t+T", "target_goal": "the target's goal region"}
+
+
 def parameters(rec: Recording, raw: dict[str, Any]) -> list[tuple[str, str]]:
     """(label, value with unit) of the scenario's parameters, from the recording first, the file second."""
     m = rec.meta
@@ -86,7 +89,7 @@ def parameters(rec: Recording, raw: dict[str, Any]) -> list[tuple[str, str]]:
         ("Objective weights w1, w2, w3",
          ", ".join(f"{float(weights[k]):g}" for k in ("w1", "w2", "w3") if k in weights) or None),
         ("P3 solver", m.get("backend") or _get(raw, "planner", "backend")),
-        ("Agents' terminal goal", m.get("agent_goal") or _get(raw, "planner", "agent_goal")),
+        ("Agents' terminal goal G_o", GOALS.get(str(m.get("agent_goal") or _get(raw, "planner", "agent_goal")))),
         ("Particles per filter", m.get("particles") or _get(raw, "estimation", "particles")),
         ("Target's initial estimate μ0", _vec(_get(raw, "target", "mu0"), "m, m/s") if _get(raw, "target", "mu0") else None),
         ("Target's goal region", f"{_vec(rec.goal_m)} centre, {_vec(rec.goal_size_m)} size"),
@@ -94,7 +97,6 @@ def parameters(rec: Recording, raw: dict[str, Any]) -> list[tuple[str, str]]:
                               if _get(raw, "target", "failsafe_jammed_steps") else None)),
         ("Area", f"{_vec(rec.area_min_m)} to {_vec(rec.area_max_m)}"),
         ("Obstacles", f"{len(rec.obstacles)} cuboid{'s' if len(rec.obstacles) != 1 else ''}"),
-        ("Seed", m.get("seed", raw.get("seed"))),
     ]
     return [(k, str(v)) for k, v in rows if v not in (None, "", "None")]
 
