@@ -1,4 +1,4 @@
-"""Clocks the services take instead of reading time themselves (STYLE 2)."""
+"""Clocks the services take instead of reading time themselves (docs/architecture.md, "Code rules", Clock)."""
 from __future__ import annotations
 
 import time

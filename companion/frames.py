@@ -1,4 +1,4 @@
-"""Frame conversions for the autopilot link: mission ENU ↔ NED ↔ WGS-84 (ARCHITECTURE, "Frames").
+"""Frame conversions for the autopilot link: mission ENU ↔ NED ↔ WGS-84 (docs/architecture.md, "Frames, units, ids").
 
 The mission frame is ENU on the tangent plane at a geodetic origin. Autopilots
 speak NED (local) and WGS-84 (global). This is the only module that converts;

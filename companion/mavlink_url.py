@@ -1,4 +1,4 @@
-"""The autopilot link's address as one URL string (STYLE 9), parsed once into what pymavlink takes.
+"""The autopilot link's address as one URL string (docs/architecture.md, "Code rules", Configuration), parsed once into what pymavlink takes.
 
 Accepted forms (pymavlink's own and MAVSDK's):
 - UDP/TCP: ``udpin:HOST:PORT``, ``udpout:HOST:PORT``, ``udp:HOST:PORT``, ``tcp:HOST:PORT``, ``tcpin:HOST:PORT``

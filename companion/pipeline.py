@@ -1,4 +1,4 @@
-"""One agent's planning step as pure functions (ARCHITECTURE "One planning step").
+"""One agent's planning step as pure functions (docs/architecture.md, "One planning step").
 
 estimate → fuse → predict → plan, arrays in and arrays out. The companion
 service calls these between its I/O; the in-process experiment runner calls

@@ -1,4 +1,4 @@
-"""Safety supervisor (sans-I/O): every setpoint passes through it (ARCHITECTURE "Safety supervisor").
+"""Safety supervisor (sans-I/O): every setpoint passes through it (docs/architecture.md, "Safety supervisor").
 
 Inputs are plain values plus `now`; outputs are a decision (what to stream or
 command) and events. No sockets, no clocks: the service feeds it, tests drive it.

@@ -1,4 +1,4 @@
-"""The one wire schema: every payload that crosses a process over Zenoh (ARCHITECTURE, "Wire contract").
+"""The one wire schema: every payload that crosses a process over Zenoh (docs/architecture.md, "Wire contract").
 
 Every message is a frozen pydantic model with ``extra="forbid"`` and finite
 numbers only, and carries

@@ -1,4 +1,4 @@
-"""The per-drone companion service: a thin asyncio shell around the pure pipeline (ARCHITECTURE steps 1–7).
+"""The per-drone companion service: a thin asyncio shell around the pure pipeline (docs/architecture.md, "One planning step" 1–7).
 
 Tasks (one TaskGroup):
 - step loop: on each step (a `sim/clock` message in SITL, the wall clock in the
@@ -333,7 +333,7 @@ class Companion:
         return True
 
     async def run_step(self, step: int, t: float) -> None:
-        """ARCHITECTURE steps 1–7 for step `step` at mission time t."""
+        """docs/architecture.md "One planning step" 1–7 for step `step` at mission time t."""
         assert self.link is not None and self._worker is not None
         w0 = time.monotonic()
         timing: dict[str, float] = {"wall_start": time.time()}  # Unix time: lines up the team's logs

@@ -1,4 +1,4 @@
-"""Zenoh session setup and the one adapter from zenoh's callback threads to asyncio (STYLE 8).
+"""Zenoh session setup and the one adapter from zenoh's callback threads to asyncio (docs/architecture.md, "Code rules", Thin shells).
 
 SITL default: peer mode, loopback endpoints given explicitly, multicast scouting off.
 Imported by the bridge and the services; zenoh itself is imported lazily.

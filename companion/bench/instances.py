@@ -3,7 +3,7 @@
 A `Scenario` is one planning step of the team: agent and target states in the
 300×300×100 m area (Sec. Simulation Setup), the target's goal, its predicted
 trajectory (the target's own P1 toward the goal, as the agents predict it;
-ARCHITECTURE, target motion model) and optional cuboid obstacles between
+docs/architecture.md, "Target motion model") and optional cuboid obstacles between
 target and goal. Families:
 - "random": agents and target uniform in the area (Table 1);
 - "clustered": agents within 30 m of the target (like Fig. 8): detection and

@@ -57,7 +57,7 @@ def dodecahedron_inradius_ratio() -> float:
 
 
 def circumscribing_dodecahedron_halfspaces(radius: float) -> tuple[Array, Array]:
-    """Same normals, scaled so the sphere of radius R is inscribed (keep-out use, see ARCHITECTURE)."""
+    """Same normals, scaled so the sphere of radius R is inscribed (keep-out use, docs/architecture.md, "Sensing polytopes")."""
     D, _ = dodecahedron_halfspaces(radius)
     return D, np.full(12, float(radius))
 

@@ -7,8 +7,8 @@ At every step t (time t·Δt):
    fail-safe triggered); agents move by eq. agent_dynamics with the first control
    of their last plan;
 2. each agent takes a radar measurement with noise Σ when the target is within R;
-3. each agent runs its particle filter from the last fused Gaussian (ARCHITECTURE
-   step 3), the team fuses by covariance intersection in id order (eq. fusion1-2);
+3. each agent runs its particle filter from the last fused Gaussian (docs/architecture.md,
+   "One planning step", 3), the team fuses by covariance intersection in id order (eq. fusion1-2);
 4. P1 is solved at the fused estimate toward the known goal G; its controls drive
    the prediction (eq. state_prediction) and the next step's filter transition;
 5. agents plan P3 sequentially: agent j sees this step's plans of agents i < j and

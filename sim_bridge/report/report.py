@@ -32,7 +32,7 @@ def _mean(values: list[float] | np.ndarray) -> float | None:
 
 
 def build_report(rec: Recording) -> dict[str, Any]:
-    """Per-step and summary metrics of a recording (ARCHITECTURE, Metrics)."""
+    """Per-step and summary metrics of a recording (docs/architecture.md, "Metrics")."""
     ids = rec.agent_ids
     det_sphere, det_poly, err = [], [], []
     int_sphere: list[list[list[int]]] = []

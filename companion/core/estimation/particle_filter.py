@@ -111,7 +111,7 @@ def filter_step(
 
 @dataclass
 class GaussianResetFilter:
-    """The filter as ARCHITECTURE step 3 runs it: each step the prior is the
+    """The filter as docs/architecture.md "One planning step" 3 runs it: each step the prior is the
     last fused Gaussian, sampled afresh, so fusion feeds back into every agent."""
 
     model: PointMassModel

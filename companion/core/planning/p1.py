@@ -3,7 +3,7 @@
     min ‖H x_{t+T} − G_o‖² + λ Σ_{τ=1}^{T−1} ‖u_τ − u_{τ−1}‖²
 
 The simulated target flies it; the agents solve it too, at the fused
-estimate, to predict the target's controls (ARCHITECTURE, target motion model).
+estimate, to predict the target's controls (docs/architecture.md, "Target motion model").
 Without obstacles it is a convex QP (strictly convex for λ > 0: a unique optimum).
 """
 from __future__ import annotations
