@@ -208,7 +208,8 @@ def test_killing_a_companion_ends_the_run_cleanly(tmp_path):
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)
     assert proc.returncode == 1
-    assert "companion2 exited" in out
+    assert "companion2 was killed by SIGKILL" in out, out[-2000:]
+    assert "the run did not complete" in out and (run / "report.html").exists()  # the report from what was recorded
     msgs = list(read_messages(run / "recording.mcap"))
     assert len(msgs) > 50  # the partial recording is readable
     assert not _no_orphans(run)

@@ -98,3 +98,33 @@ def test_really_full_filesystem_with_a_low_minimum_is_refused_as_unwritable(tmp_
            f"(dd if=/dev/zero of={mnt}/fill bs=4k 2>/dev/null || true)"
     proc = _sitl(sc, out, fill)
     _assert_refused(proc, out, "No space left on device")
+
+
+def test_a_previous_run_is_refused_unless_force(tmp_path: Path, scenario: Path) -> None:
+    out = tmp_path / "run"
+    (out / "logs").mkdir(parents=True)
+    (out / "recording.mcap").write_bytes(b"an earlier run")
+    (out / "logs" / "bridge.log").write_text("old")
+    (out / "notes.txt").write_text("the user's")
+    line = _assert_refused(_sitl(scenario, out), out, "previous run (recording.mcap)")
+    assert "--force" in line and (out / "recording.mcap").read_bytes() == b"an earlier run"
+    from sim_bridge.sitl.outdir import refuse_or_clear_previous_run
+
+    refuse_or_clear_previous_run(out, force=True)  # what --force does before the run starts
+    assert not (out / "recording.mcap").exists() and not (out / "logs").exists()
+    assert (out / "notes.txt").read_text() == "the user's"  # nothing trackjam did not write is touched
+
+
+def test_a_port_in_use_is_named_with_the_process_holding_it(tmp_path: Path) -> None:
+    import os
+    import socket
+
+    sc = tmp_path / "ports.toml"
+    sc.write_text(scenario_text("ports", 2, 23120, 23620, steps=5))
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 23121))  # companion 1's Zenoh port
+        s.listen()
+        proc = _sitl(sc, tmp_path / "run")
+    line = _assert_refused(proc, Path("port 23121"), "companion 1's Zenoh port")
+    assert f"in use by PID {os.getpid()} (" in line, line
+    print(f"FIGURE port clash: exit 2, {line!r}")
