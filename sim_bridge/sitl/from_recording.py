@@ -53,9 +53,6 @@ def recording_from_mcap(path: str | Path) -> Recording:
         elif isinstance(msg, schema.Plan) and msg.sender_agent_id is not None:
             plans.setdefault(msg.step, {})[msg.sender_agent_id] = msg
     steps = sorted(k for k in truth if k >= start_step and (final_step is None or k < final_step))
-    landed_at = next((k for k in steps if truth[k].target_landed), None)
-    if landed_at is not None:
-        steps = [k for k in steps if k <= landed_at]  # the run ends when the target is down
     if not steps:
         raise ValueError(f"{path}: no ground truth after the mission start (step {start_step})")
     ids = list(info["agent_ids"])

@@ -155,11 +155,9 @@ class Progress:
             self._finish(k)
 
     def flush(self) -> None:
-        """Finish what is left (the run is over): up to the landing step, or the current step."""
+        """Finish what is left (the run is over): every step the bridge ran."""
         with self.lock:
             last = self.step - 1 if self.final else self.step  # the final tick marks the end; no step runs at it
-            if self.target_landed_at is not None:
-                last = min(last, self.target_landed_at)
             while self.done < last:
                 self._finish(self.done + 1)
 
@@ -222,9 +220,9 @@ class ProgressPrinter:
         except (BrokenPipeError, ValueError):
             self.stream = None
 
-    def line(self, text: str) -> None:
-        """A line that stays (notes, the end reason)."""
-        self._write(("\r\033[K" if self._bar else "") + text + "\n")
+    def line(self, text: str, keep_bar: bool = False) -> None:
+        """A line that stays: a note goes above the bar (cleared, redrawn with the next step); the end line below it."""
+        self._write(("\n" if keep_bar else "\r\033[K") * self._bar + text + "\n")
         self._bar = False
 
     def step(self, v: StepView, speed: float | None) -> None:
@@ -348,7 +346,7 @@ def run_sitl(scenario: str | Path, out_dir: str | Path, *, realtime: bool = Fals
         progress.flush()
         for v in progress.take():
             printer.step(v, progress.speed())
-        printer.line(f"end: {end.reason}")
+        printer.line(f"end: {end.reason}", keep_bar=True)
         if session is not None:
             session.close()
         _stop_all(parts)
@@ -418,7 +416,7 @@ def _supervise(plan: RunPlan, parts: list[Part], bridge: Part, progress: Progres
             return RunEnd(f"duration reached: {plan.scenario.duration_steps} steps after {warm} warm-up steps")
         if progress.target_landed_at is not None:
             # mission accomplished: the target's fail-safe put it down. Stop the clock first, so the bridge ends
-            # on this step (its last clock tick marks the end) and the recorder gets everything up to it
+            # within a step of it (its final clock tick marks the end) and the recorder gets everything up to it
             landed = progress.target_landed_at
             bridge.signal_group(signal.SIGTERM)
             try:

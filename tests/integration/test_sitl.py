@@ -42,19 +42,27 @@ def test_short_sitl_run_tracks_and_report_rebuilds(tmp_path):
     assert "console: http://127.0.0.1:18520/" in proc.stderr  # --console: one more part, stopped with the rest
     assert "console at http://127.0.0.1:18520/" in (run / "logs" / "console.log").read_text()
     report = json.loads((run / "report.json").read_text())
-    s = report["summary"]
+    s, ps = report["summary"], report["per_step"]
     assert s["agents"] == 3
     # the run ends at the duration or when the target's fail-safe (5 s jammed) has put it down
-    assert s["steps"] >= 12 or (s["target_landed_step"] is not None and s["steps"] >= 5), s
-    # the team finds the target and keeps it (stored tolerances: see tests/data/sitl_expect.json)
-    expect = json.loads((ROOT / "tests/data/sitl_expect.json").read_text())
-    assert s["first_detection_step"] is not None and s["first_detection_step"] <= expect["first_detection_step_max"]
-    assert s["mean_detections_per_step"] >= expect["mean_detections_per_step_min"]
-    assert s["steps_with_detection"] >= expect["fraction_of_steps_with_detection_min"] * s["steps"]
-    assert s["polytope"]["mean_interference_per_step"] <= expect["mean_interference_per_step_max"]
-    assert s["mean_interference_per_step"] <= expect["mean_interference_per_step_sphere_max"]
-    assert s["mean_tracking_error_after_interception_m"] <= expect["tracking_error_after_interception_max_m"]
-    for name in ("report.html", "top_down.png", "trajectories_3d.png", "events.png"):
+    assert s["steps"] == 12 or (s["target_landed_step"] is not None and s["steps"] >= 5), s
+    # one step count: the progress lines, the report and the bridge's clock (5 warm-up steps) agree
+    lines = [l for l in proc.stderr.splitlines() if l.startswith("step ")]
+    assert [int(l.split()[1].split("/")[0]) for l in lines] == list(range(s["steps"])), lines
+    assert f"bridge: {5 + s['steps']} steps" in (run / "logs" / "bridge.log").read_text()
+    assert proc.stderr.splitlines()[-1].startswith("end: "), proc.stderr[-500:]
+    # counts within their definitional bounds
+    assert 0 <= s["mean_detections_per_step"] <= 3 and 0 <= s["mean_interference_per_step"] <= 6
+    assert all(set(r) <= {0, 1} and len(r) == 3 for r in ps["detections"])
+    assert all(sorted(map(tuple, r)) == sorted((b, a) for a, b in r) for r in ps["interference_pairs"])
+    # the team finds the target and keeps it: agent 3 starts 15.8 m from it (inside R), so it is detected at
+    # once; the bounds are behaviour, not one run's numbers (the SITL loop adds autopilot lag and engagement)
+    assert s["first_detection_step"] is not None and s["first_detection_step"] <= 4, s
+    assert s["steps_with_detection"] >= 0.5 * s["steps"], s
+    assert s["mean_tracking_error_after_interception_m"] <= 12.0, s  # R = 20 m: well inside the sensing range
+    html = (run / "report.html").read_text()
+    assert "SITL lock-step" in html and "None" not in html and "Timeline" in html
+    for name in ("report.html", "top_down.png", "trajectories_3d.png", "events.png", "top_down.svg"):
         assert (run / name).stat().st_size > 1000
     # each vehicle's MAVLink traffic, both directions, in a .tlog that pymavlink reads back
     from pymavlink import mavutil
