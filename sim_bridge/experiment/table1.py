@@ -12,8 +12,6 @@ fresh plans); "centralized" one P2 solve for the whole team.
 from __future__ import annotations
 
 import argparse
-import importlib
-import importlib.util
 import json
 import logging
 import sys
@@ -83,7 +81,8 @@ def solve_distributed(inst: Instance, backend: str, time_limit: float, mip_gap: 
 def solve_centralized(inst: Instance, backend: str, time_limit: float, mip_gap: float = 1e-4) -> float | None:
     """One centralized P2 solve (companion.core.planning.p2) of the same instance, every agent's G_o the predicted
     target position at t+T as in the distributed runs."""
-    p2 = importlib.import_module("companion.core.planning.p2")
+    from companion.core.planning import p2
+
     prob = p2.P2Problem(
         model=MODEL, horizon=inst.horizon, v_max=20.0, u_max=25.0, radius=20.0, weights=Weights(1.0, 1.0, 1.0),
         agent_states=inst.agents, goal=np.asarray(inst.target_prediction[-1], float),
@@ -108,7 +107,6 @@ def run_table1(args: argparse.Namespace) -> int:
             backends.append(args.baseline)
         except BackendUnavailable as exc:
             log.info("baseline %s not installed: %s", args.baseline, exc)
-    have_p2 = importlib.util.find_spec("companion.core.planning.p2") is not None
     rows: list[dict[str, Any]] = []
     for T in (3, 5):
         for n in (3, 5, 7):
@@ -118,7 +116,7 @@ def run_table1(args: argparse.Namespace) -> int:
                 cent: list[float] = []
                 for inst in insts:
                     dist += solve_distributed(inst, be, args.time_limit, args.mip_gap)
-                    if have_p2 and not args.no_p2:
+                    if not args.no_p2:
                         c = solve_centralized(inst, be, args.time_limit, args.mip_gap)
                         if c is not None:
                             cent.append(c)
@@ -128,7 +126,7 @@ def run_table1(args: argparse.Namespace) -> int:
                              "paper_distributed_s": paper_d, "paper_centralized_s": paper_c})
                 sys.stderr.write(f"\rtable1: agents={n} T={T} {be} done")
     sys.stderr.write("\n")
-    _print_table(rows, have_p2 and not args.no_p2)
+    _print_table(rows, not args.no_p2)
     if args.json:
         with open(args.json, "w", encoding="utf-8") as fh:
             json.dump({"rows": rows}, fh, indent=1)
@@ -143,7 +141,7 @@ def _print_table(rows: list[dict[str, Any]], with_p2: bool) -> None:
     out = sys.stdout
     out.write("Table 1: solve time per planning step (s): centralized P2 (whole team) vs distributed P3 (one agent)\n")
     if not with_p2:
-        out.write("  P2 (companion.core.planning.p2) is not available in this tree: centralized columns are n/a\n")
+        out.write("  --no-p2: centralized columns are n/a\n")
     out.write(f"{'agents':>6} {'T':>2} {'backend':>8} | {'P2 mean':>7} {'median':>7} {'p95':>7} | "
               f"{'P3 mean':>7} {'median':>7} {'p95':>7} | {'paper P2':>8} {'paper P3':>8}\n")
     for r in rows:
