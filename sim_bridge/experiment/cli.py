@@ -85,7 +85,6 @@ def run(args: argparse.Namespace) -> int:
         rec.save(out / "recording.json")
         from sim_bridge.report.html import write_run_report
 
-        rec.meta["run"] = {"mode": "in-process experiment" + (f" (--set {' '.join(args.set)})" if args.set else "")}
         _, report = write_run_report(rec, out, Path(args.args[0]), figures=not args.no_figures)
         s = report["summary"]
         sys.stdout.write(
