@@ -418,9 +418,11 @@ def _supervise(plan: RunPlan, parts: list[Part], bridge: Part, progress: Progres
             # mission accomplished: the target's fail-safe put it down. Stop the clock first, so the bridge ends
             # within a step of it (its final clock tick marks the end) and the recorder gets everything up to it
             landed = progress.target_landed_at
-            bridge.signal_group(signal.SIGTERM)
             try:
                 if bridge.proc is not None:
+                    # the bridge process alone (not its group): it finishes the step with its target worker and
+                    # publishes its final clock tick, so it counts the steps the report counts
+                    bridge.proc.send_signal(signal.SIGTERM)
                     bridge.proc.wait(10.0)
             except subprocess.TimeoutExpired:
                 pass
