@@ -154,7 +154,22 @@ def timeline(rec: Recording, report: dict[str, Any]) -> list[tuple[int, str, str
     end = rec.meta.get("run", {}).get("end_reason")
     if end:
         rows.append((s["steps"] - 1, "run", f"ended: {end}"))
-    return sorted(rows, key=lambda r: r[0])
+    return _merge_runs(sorted(rows, key=lambda r: r[0]))
+
+
+def _merge_runs(rows: list[tuple[int, str, str]]) -> list[tuple[int, str, str]]:
+    """The same thing from the same source on consecutive steps is one row: 'no plan (missing), steps 6–16'."""
+    last: dict[tuple[str, str], list[int]] = {}  # (who, what) -> [first step, last step, row index]
+    out: list[tuple[int, str, str]] = []
+    for k, who, what in rows:
+        run = last.get((who, what))
+        if run is not None and run[1] == k - 1:
+            run[1] = k
+            out[run[2]] = (run[0], who, f"{what}, steps {run[0]}–{k}")
+            continue
+        last[(who, what)] = [k, k, len(out)]
+        out.append((k, who, what))
+    return out
 
 
 CSS = """body{font-family:system-ui,-apple-system,'Segoe UI',sans-serif;max-width:1100px;margin:1.5em auto;color:#222;

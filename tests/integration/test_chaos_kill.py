@@ -115,7 +115,7 @@ def test_kill_minus_9_one_of_five_and_restart(tmp_path: Path) -> None:
     back = min((k for k in done.get(VICTIM, set()) if k >= start_step), default=None)
     assert rejoin is not None and back is not None and back - rejoin <= 2, (rejoin, back)
     victim_before = max((k for k in done.get(VICTIM, set()) if k <= kill_step), default=None)
-    print(f"\nFIGURE kill -9: agent {VICTIM} of {N} killed at step {kill_step} (last step done {victim_before}), "
+    print(f"\nFIGURE kill -9 (clock steps): agent {VICTIM} of {N} killed at step {kill_step} (last step done {victim_before}), "
           f"restarted at step {start_step}; survivors on time {on_time * 100:.1f} % of {total} agent-steps "
           f"(deadline misses {late}, missing {missing}); its PX4 vehicle in HOLD at step {hold_step}; "
           f"loss reported by agents {sorted({int(s) for _, s in left})} at steps {sorted({s for s, _ in left})}; "
