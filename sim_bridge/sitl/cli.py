@@ -8,7 +8,7 @@ from typing import Any
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("scenario", help="scenario TOML (the experiments' format, plus optional [sitl] and [safety])")
+    p.add_argument("scenario", help="scenario TOML (the one format of trackjam experiment / sitl / bridge)")
     p.add_argument("--out", required=True, help="run directory (created; one holding a previous run is refused)")
     p.add_argument("--force", action="store_true", help="replace the previous run in --out")
     p.add_argument("--realtime", action="store_true", help="wall-clock instead of lock-step")
@@ -17,6 +17,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    "or 'heartbeat:agent=1,at=8,for=4;deny:agent=1,at=8,for=4' (see sim_bridge/sitl/chaos.py)")
     p.add_argument("--impair", default="", help="degraded links without netem, e.g. 'loss=20,delay=50,jitter=20' "
                    "(%%, ms, ms) on every companion's Zenoh and MAVLink link (needs root; sim_bridge/impair.py)")
+    p.add_argument("--insecure", action="store_true",
+                   help="plain TCP and unsigned MAVLink (debugging; default: a per-run team CA, mTLS + ACL, signing)")
     p.add_argument("--console", action="store_true",
                    help="also run the operator console (http://127.0.0.1:[sitl] console_port, default 8080)")
 
@@ -44,7 +46,8 @@ def run(args: argparse.Namespace) -> int:
 
     out = Path(args.out)
     try:
-        sc, sitl, _, _ = load(args.scenario)
+        sc = load(args.scenario)
+        sitl = sc.sitl
         refuse_or_clear_previous_run(out, args.force)
         check_output_dir(out, sitl.min_free_mb)
         if not sitl.netns and not args.impair:
@@ -55,7 +58,7 @@ def run(args: argparse.Namespace) -> int:
     code = 0
     try:
         rec = run_sitl(args.scenario, out, realtime=args.realtime, timeout_s=args.timeout, console=args.console,
-                       chaos=args.chaos, impair=args.impair)
+                       chaos=args.chaos, impair=args.impair, insecure=args.insecure)
     except (ScenarioFileError, ChaosSpecError, ImpairSpecError) as exc:
         raise UsageError(str(exc)) from exc
     except SitlError as exc:
