@@ -83,6 +83,7 @@ class StepView:
     tracking_error: float | None = None
     target_landed: bool = False
     notes: list[str] = field(default_factory=list)
+    speed: float | None = None  # × real time from the mission's step 0 to the end of this step
 
 
 @dataclass
@@ -96,11 +97,11 @@ class Progress:
 
     n_agents: int = 1
     dt: float = 1.0
+    warm: int = 0
     step: int = -1
     done: int = -1
     final: bool = False
     target_landed_at: int | None = None
-    first_wall: float | None = None
     wall: dict[int, float] = field(default_factory=dict)
     truth: dict[int, np.ndarray] = field(default_factory=dict)
     landed: dict[int, bool] = field(default_factory=dict)
@@ -127,8 +128,6 @@ class Progress:
                 return
             self.step, self.final = msg.step, msg.final
             self.times[msg.step] = msg.sim_time_s
-            if self.first_wall is None:
-                self.first_wall = time.monotonic()
             self.wall[msg.step] = time.monotonic()
             self._finish_ready()
         elif isinstance(msg, schema.SimTruthEvents):
@@ -162,13 +161,13 @@ class Progress:
             while self.done < last:
                 self._finish(self.done + 1)
 
-    def speed(self) -> float | None:
-        """Simulated seconds per wall second since the first clock tick."""
-        with self.lock:
-            if self.first_wall is None or self.done < 0:
-                return None
-            wall = self.wall.get(self.done + 1, time.monotonic()) - self.first_wall
-            return (self.done + 1) * self.dt / wall if wall > 0 and self.step > 0 else None
+    def _speed(self, k: int) -> float | None:
+        """Simulated seconds per wall second from the mission's step 0 to the end of step k (the warm-up's pace is the
+        engage sequence's, so it has none)."""
+        start, end = self.wall.get(self.warm), self.wall.get(k + 1)
+        if start is None or end is None or k < self.warm or end <= start:
+            return None
+        return (k + 1 - self.warm) * self.dt / (end - start)
 
     def _finish(self, k: int) -> None:
         self.done = k
@@ -178,7 +177,7 @@ class Progress:
             err = float(np.linalg.norm(fused[0][0:3] - self.truth[k][0:3]))
         jam, inter = self.jam.get(k, (0, 0))
         self.finished.append(StepView(k, self.times.get(k, 0.0), jam, inter, err, self.landed.get(k, False),
-                                      self.notes.pop(k, [])))
+                                      self.notes.pop(k, []), self._speed(k)))
         for store in (self.estimates, self.truth, self.jam, self.landed, self.times):
             for old in [s for s in store if s <= k]:
                 del store[old]
@@ -226,9 +225,9 @@ class ProgressPrinter:
         self._write(("\n" if keep_bar else "\r\033[K") * self._bar + text + "\n")
         self._bar = False
 
-    def step(self, v: StepView, speed: float | None) -> None:
+    def step(self, v: StepView) -> None:
         k = v.clock_step - self.warm
-        pace = "" if speed is None else f"  x{speed:4.1f} real time"
+        pace = "" if v.speed is None else f"  x{v.speed:4.1f} real time"
         if k < 0:
             text = f"warm-up {k + self.warm + 1:3d}/{self.warm}{pace}"
         else:
@@ -308,7 +307,7 @@ def run_sitl(scenario: str | Path, out_dir: str | Path, *, realtime: bool = Fals
     from companion.zenoh_io import open_session
 
     warm = int(round(plan.sitl.warmup_s / plan.scenario.dt_s))
-    progress = Progress(n_agents=len(plan.agent_files), dt=plan.scenario.dt_s)
+    progress = Progress(n_agents=len(plan.agent_files), dt=plan.scenario.dt_s, warm=warm)
     printer = ProgressPrinter(progress_stream, warm, plan.scenario.duration_steps, plan.scenario.dt_s)
     session = None
     wall0 = time.monotonic()
@@ -348,7 +347,7 @@ def run_sitl(scenario: str | Path, out_dir: str | Path, *, realtime: bool = Fals
     finally:
         progress.flush()
         for v in progress.take():
-            printer.step(v, progress.speed())
+            printer.step(v)
         printer.line(f"end: {end.reason}", keep_bar=True)
         if session is not None:
             session.close()
@@ -404,7 +403,7 @@ def _supervise(plan: RunPlan, parts: list[Part], bridge: Part, progress: Progres
         progress.news.wait(0.2)
         progress.news.clear()
         for v in progress.take():
-            printer.step(v, progress.speed())
+            printer.step(v)
         if chaos_plan.actions and progress.step >= 0:
             for text in _apply_chaos(chaos_plan, progress.step - warm, progress.step, parts, env, session, plan,
                                      out / "chaos.jsonl"):
