@@ -31,17 +31,18 @@ HERE = Path(__file__).resolve().parent
 SCENARIO = HERE / "data" / "short_scenario.toml"
 STEPS, AGENTS, FAILSAFE_K = 10, 3, 5
 
-# Measured spread of the short scenario over seeds 1-20 (2026-12-18, AMD EPYC 2-core VM,
-# `python -m tests.test_experiment_e2e`, which prints these numbers): per seed,
-#   detections/step       min 1.2  max 2.2  mean 1.51  sd 0.29
-#   interference/step     min 3.2  max 4.0  mean 3.75  sd 0.22   (ordered pairs; 6 is the maximum)
+# Measured spread of the short scenario over seeds 1-20, twice on 2026-12-18 (AMD EPYC 2-core VM,
+# `python -m tests.test_experiment_e2e`, which prints these numbers): with P3 by SCIP and the runner's
+# own step (commit e52ffa7), and with the bnb default and the companions' step machine (merge of main):
+#   detections/step       min 1.2 / 1.3  max 2.2 / 2.2  mean 1.51 / 1.52  sd 0.29 / 0.29
+#   interference/step     min 3.2 / 3.6  max 4.0 / 4.0  mean 3.75 / 3.84  sd 0.22 / 0.10  (ordered pairs; 6 is the maximum)
 #   first detection step  0 on every seed (agent 3 starts 15.8 m from the target, inside R)
-#   target landed step    min 4    max 7    mean 4.6 (fail-safe after K = 5 jammed steps: >= 4 by definition)
-#   steps with detection  min 7    max 8    of 10
+#   target landed step    4-7, mean 4.6 (fail-safe after K = 5 jammed steps: >= 4 by definition)
+#   steps with detection  7-8 of 10
 # The test takes the mean over SEEDS (4 seeds); each bound is the measured per-seed range widened by
-# about 3 sd / sqrt(4) of a 4-seed mean (0.45 and 0.35), so a spread like the measured one on another CPU passes, while a
-# regression that halves detections, or lets the agents sit in each other's range (6 pairs per step), fails. Measured on one CPU type only:
-# widen with data from another, never by trial and error.
+# about 3 sd / sqrt(4) of a 4-seed mean (0.45 and 0.35), so a spread like the measured ones on another CPU or
+# another solver passes, while a regression that halves detections, or lets the agents sit in each other's range
+# (6 pairs per step), fails. Measured on one CPU type only: widen with data from another, never by trial and error.
 SEEDS = (11, 12, 13, 14)
 SPREAD = {
     "mean_detections_per_step": (1.2 - 0.45, 2.2 + 0.45),
