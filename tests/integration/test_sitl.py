@@ -183,7 +183,8 @@ def test_many_hosts_layout_runs_each_companion_in_its_own_network_namespace(tmp_
     assert sorted(in_ns) == [1, 2, 3], in_ns  # each companion ran inside its own namespace
     assert proc.returncode == 0, out[-2000:] + err[-2000:]
     cfg = (run / "agents" / "agent2.toml").read_text()
-    assert "udpin:10.77.3.12:" in cfg and "tcp/10.77.3.12:" in cfg and "127.0.0.1" not in cfg
+    # Zenoh over TLS by default (tcp/ with --insecure): either way on the namespace's own address
+    assert "udpin:10.77.3.12:" in cfg and ("tls/10.77.3.12:" in cfg or "tcp/10.77.3.12:" in cfg) and "127.0.0.1" not in cfg
     s = json.loads((run / "report.json").read_text())["summary"]
     # what this test is for is the layout (tracking quality is the other tests'): the team ran and saw the target
     assert s["steps"] >= 5 and s["first_detection_step"] is not None, s
