@@ -33,6 +33,10 @@ BACKEND = "bnb"
 #: per-solve work budget of "bnb" in node QPs (deterministic, unlike a time limit); 0: exact
 QP_LIMIT = 60
 TIME_LIMIT_S = 10.0
+#: hard separation between the agents' plans (m), and the obstacle inflation: vehicle radius + tracking margin
+MIN_SEPARATION_M = 5.0
+VEHICLE_RADIUS_M = 0.5
+OBSTACLE_MARGIN_M = 1.0
 MIP_GAP = 1e-4
 TARGET_MIP_GAP = 1e-9  # the simulated target's own P1: exact
 GOAL_SIZE_M = (20.0, 20.0, 20.0)

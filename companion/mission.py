@@ -19,7 +19,7 @@ from __future__ import annotations
 import logging
 import stat
 from pathlib import Path
-from typing import Annotated, Any, Literal
+from typing import Annotated, Literal
 
 import numpy as np
 from pydantic import Field, field_validator, model_validator
@@ -40,7 +40,8 @@ from companion.strict import (
 __all__ = ["ConfigError", "Strict", "MissionIn", "AgentConfigIn", "load_mission", "load_agent_config"]
 
 #: top-level scenario keys that only a simulation reads (`sim_bridge.scenario.ScenarioIn`)
-SCENARIO_ONLY_KEYS = ("schema_version", "description", "seed", "duration_steps", "agents", "bridge", "sitl")
+SCENARIO_ONLY_KEYS = ("schema_version", "description", "seed", "duration_steps", "agents", "bridge", "sitl",
+                      "target_behaviour")
 
 Backend = Literal["bnb", "scip", "gurobi"]
 log = logging.getLogger(__name__)
@@ -122,6 +123,11 @@ class PlannerIn(Strict):
     # Deterministic (a time limit is not: lock-step replays need the same plans under any load) and the
     # same in the companion and the in-process experiment. 0: no budget (exact, to time_limit_s).
     qp_limit: Annotated[int, Field(ge=0, le=10_000_000)] = D.QP_LIMIT
+    #: hard minimum distance (m) from every peer's plan at every step (docs/planner.md); 0: off
+    min_separation_m: NonNeg = D.MIN_SEPARATION_M
+    #: obstacles are inflated by vehicle_radius_m + obstacle_margin_m (tracking margin) and cleared along each segment
+    vehicle_radius_m: NonNeg = D.VEHICLE_RADIUS_M
+    obstacle_margin_m: NonNeg = D.OBSTACLE_MARGIN_M
 
 
 class EstimationIn(Strict):
@@ -201,7 +207,10 @@ class MissionIn(Strict):
         p = self.planner
         return PlannerSettings(self.agent_model(), p.horizon, self.agent_vehicle.v_max_m_s, self.agent_vehicle.u_max_n,
                                self.radar.range_m, self.weights(), p.agent_goal, p.interference_polytope,
-                               p.backend, p.mip_gap, self.obstacle_cuboids(), p.qp_limit)
+                               p.backend, p.mip_gap, self.obstacle_cuboids(), p.qp_limit,
+                               area_lo=(self.area.min[0], self.area.min[1], max(self.area.min[2], self.safety.min_altitude_m)),
+                               area_hi=tuple(self.area.max), min_separation_m=p.min_separation_m,
+                               obstacle_inflation_m=p.vehicle_radius_m + p.obstacle_margin_m)
 
     def safety_limits(self) -> SafetyLimits:
         s = self.safety

@@ -68,6 +68,10 @@ class PlannerSettings:
     mip_gap: float = 1e-4
     obstacles: Sequence[Cuboid] = ()
     qp_limit: int = 0  # P3 work budget in node QPs (0: none), `[planner] qp_limit`
+    area_lo: Sequence[float] | None = None  # area box of planned positions, z: floor (docs/planner.md)
+    area_hi: Sequence[float] | None = None
+    min_separation_m: float = 5.0  # `[planner] min_separation_m`
+    obstacle_inflation_m: float = 1.5  # `[planner] vehicle_radius_m + obstacle_margin_m`
 
 
 def floor_cov(cov: Array) -> tuple[Array, bool]:
@@ -163,6 +167,9 @@ def plan(
         agent_state=np.asarray(own_state, float), goal=np.asarray(goal, float),
         target_prediction=np.asarray(target_prediction, float), peer_plans=dict(peer_plans),
         obstacles=ps.obstacles, interference_polytope=ps.interference_polytope,
+        area_lo=None if ps.area_lo is None else np.asarray(ps.area_lo, float),
+        area_hi=None if ps.area_hi is None else np.asarray(ps.area_hi, float),
+        min_separation_m=ps.min_separation_m, obstacle_inflation_m=ps.obstacle_inflation_m,
     )
     return solve_p3(problem, backend=ps.backend, time_limit=time_limit, mip_gap=ps.mip_gap, warm_start=warm_start,
                     qp_limit=ps.qp_limit or None)
@@ -190,7 +197,7 @@ class P1Request:
 
 @dataclass(frozen=True)
 class P3Request:
-    """Solve P3 for one agent (step 6): `solve` answers a PlanResult."""
+    """Solve P3 for one agent (step 6): `solve` answers a `P3Outcome`."""
 
     ps: PlannerSettings
     own_state: Array
@@ -204,9 +211,30 @@ class P3Request:
 SolveRequest = P1Request | P3Request
 
 
-def solve(request: SolveRequest) -> tuple[Array, str] | PlanResult:
+@dataclass(frozen=True)
+class P3Outcome:
+    """What the step needs of a P3 solve (the one place that reads `PlanResult`): a usable plan or why not."""
+
+    usable: bool
+    status: str
+    message: str
+    solve_time_s: float
+    objective: float | None = None
+    positions: Array | None = None  # (T, 3) t+1..t+T
+    velocities: Array | None = None  # (T, 3)
+    controls: Array | None = None  # (T, 3) v_t..v_{t+T-1}
+
+    @classmethod
+    def of(cls, r: PlanResult) -> "P3Outcome":
+        if not r.usable or r.positions is None or r.velocities is None or r.controls is None:
+            return cls(False, r.status, r.message, float(r.solve_time_s))
+        return cls(True, r.status, r.message, float(r.solve_time_s), r.objective, np.asarray(r.positions, float),
+                   np.asarray(r.velocities, float), np.asarray(r.controls, float))
+
+
+def solve(request: SolveRequest) -> tuple[Array, str] | P3Outcome:
     """Run one solve request (pure, picklable: the companion runs it in its solver process)."""
     if isinstance(request, P1Request):
         return target_controls(request.tm, request.mean, request.horizon, request.time_limit_s)
-    return plan(request.ps, request.own_state, request.target_prediction, request.target_goal, request.peer_plans,
-                request.time_limit_s, request.warm_start)
+    return P3Outcome.of(plan(request.ps, request.own_state, request.target_prediction, request.target_goal,
+                             request.peer_plans, request.time_limit_s, request.warm_start))

@@ -35,14 +35,17 @@ from companion.core.estimation.particle_filter import sample_gaussian
 from companion.core.metrics import consecutive_jammed, detections_sphere
 from companion.core.planning.p1 import P1Problem, solve_p1
 from companion.mission import MissionIn
-from companion.step import StepConfig, StepMachine
+from companion.step.machine import StepConfig, StepMachine
 from companion.step.team import InMemoryTeam
+from sim_bridge import target_behaviour
 from sim_bridge.experiment.scenario import ScenarioIn
 from sim_bridge.report.recording import Recording
 
 Array = NDArray[np.float64]
 log = logging.getLogger(__name__)
 
+#: plan statuses that are the solver's own plan (a recovery plan is the safest feasible one, not a fallback)
+USABLE = ("optimal", "time_limit", "recovery")
 ProgressFn = Callable[[int, int], None]
 
 #: ScenarioIn tables that are the companions' mission tables (the rest is simulation: agents, seed, duration)
@@ -101,6 +104,7 @@ def run_experiment(sc: ScenarioIn, progress: ProgressFn | None = None,
     root = np.random.SeedSequence(sc.seed)
     target_ss, agents_ss = root.spawn(2)
     target_rng = np.random.default_rng(target_ss)
+    behaviour_rng = np.random.default_rng(root.spawn(1)[0])  # evasive jinks only: other streams stay as they are
     agent_children = agents_ss.spawn(N)
     radar_rngs = [np.random.default_rng(c.spawn(2)[0]) for c in agent_children]
     filter_rngs = [np.random.default_rng(c.spawn(2)[1]) for c in agent_children]
@@ -148,9 +152,9 @@ def run_experiment(sc: ScenarioIn, progress: ProgressFn | None = None,
             counts["covariances_floored"] += bool(rec.get("cov_floored"))
             counts["p1_failures"] += rec.get("motion_model") == "cv"
             rec_plans[t, i - 1] = np.asarray(plan.positions_enu)
-            rec_solve[t, i - 1] = plan.solve_time_s if plan.solve_status in ("optimal", "time_limit") else np.nan
+            rec_solve[t, i - 1] = plan.solve_time_s if plan.solve_status in USABLE else np.nan
             status = plan.solve_status
-            statuses.append(status if status in ("optimal", "time_limit") else f"fallback:{status}")
+            statuses.append(status if status in USABLE else f"fallback:{status}")
         fused = [machines[i].fused for i in ids]
         counts["fused_disagreements"] += sum(not (np.array_equal(f[0], fused[0][0]) and np.array_equal(f[1], fused[0][1]))
                                              for f in fused[1:])
@@ -165,7 +169,11 @@ def run_experiment(sc: ScenarioIn, progress: ProgressFn | None = None,
             landed_step = t
             landing_goal = np.array([x[0], x[1], sc.area.min[2]])
             log.info("t=%d: target jammed for %d steps, fail-safe auto-land", t, k_fs)
-        target_control, ok = _target_control(sc, x, goal if landing_goal is None else landing_goal)
+        g = target_behaviour.goal_at(sc.target_behaviour, t, x, goal) if landing_goal is None else landing_goal
+        target_control, ok = _target_control(sc, x, g)
+        if landing_goal is None:
+            target_control = target_behaviour.perturb_control(sc.target_behaviour, t, target_control,
+                                                              sc.target.vehicle.u_max_n, behaviour_rng)
         counts["p1_failures"] += not ok
 
         rec_true[t], rec_est[t] = x, fused_mean
