@@ -17,7 +17,7 @@ over hypotheses m (default `default_hypotheses`):
 Each agent keeps one particle set per hypothesis (its local, model-conditional posterior);
 the team exchanges only the collapsed Gaussian and the model probabilities. One step:
 
-1. fusion feedback (ARCHITECTURE step 3, the Gaussian reset): the agent's sets are mapped by
+1. fusion feedback (docs/architecture.md "One planning step", 3: the Gaussian reset): the agent's sets are mapped by
    the affine x ↦ μ_f + A (x − μ_l), A = L_f L_l⁻¹ (Cholesky factors), so the mixture's mean
    and covariance become the fused (μ_f, P_f) while the differences between the models
    (a landing branch's lower speed, say) are kept (`reset_sets`); without sets (first step,
@@ -191,7 +191,7 @@ class IMMResult(FilterResult):
 
 @dataclass
 class IMMFilter:
-    """The Gaussian-reset particle filter (ARCHITECTURE step 3) over a Markov-switched set of hypotheses.
+    """The Gaussian-reset particle filter (docs/architecture.md "One planning step", 3) over a Markov-switched set of hypotheses.
 
     `n_particles` are predicted per hypothesis from the same prior draws; `reseed` (on by
     default) re-seeds from a detection that no hypothesis explains.

@@ -32,7 +32,7 @@ from companion.core.planning.trajectory import TrajectoryVars
 
 Array = NDArray[np.float64]
 
-DEFAULT_MIN_SEPARATION_M = 5.0  # d_min between agents (ARCHITECTURE, safety supervisor)
+DEFAULT_MIN_SEPARATION_M = 5.0  # d_min between agents (docs/architecture.md, "Safety supervisor")
 DEFAULT_VEHICLE_RADIUS_M = 0.5  # a small multirotor's half span
 DEFAULT_TRACKING_MARGIN_M = 1.0  # how far the flown path may stray from the planned segment
 DEFAULT_OBSTACLE_INFLATION_M = DEFAULT_VEHICLE_RADIUS_M + DEFAULT_TRACKING_MARGIN_M
