@@ -1,4 +1,4 @@
-"""Clocks the services take instead of reading time themselves (STYLE 2, ARCHITECTURE "Clock").
+"""Clocks the services take instead of reading time themselves (docs/architecture.md, "Clock").
 
 Every clock has `now()` (seconds) and `sleep_until(t)` (an awaitable that returns once
 `now() >= t`, or at once when t is past). The step machine (`companion.step`) never reads

@@ -1,4 +1,4 @@
-"""One agent's planning step as pure functions (ARCHITECTURE "One planning step").
+"""One agent's planning step as pure functions (docs/architecture.md, "One planning step").
 
 estimate → fuse → predict → plan, arrays in and arrays out. The step machine
 (`companion.step`) calls these; the companion service and the in-process
@@ -49,7 +49,7 @@ class TargetModel:
     Q: Array
     goal: Array | None  # None: goal unknown -> near-constant-velocity model
     obstacles: Sequence[Cuboid] = ()
-    #: `[estimation] target_model`: "p1" (the paper's Γu terms, ARCHITECTURE "Target motion model") or
+    #: `[estimation] target_model`: "p1" (the paper's Γu terms, docs/architecture.md "Target motion model") or
     #: "zero_input" (u = 0 with the drag and Q of the model: the paper's eq. state_prediction without Γu, an ablation)
     motion: Literal["p1", "zero_input"] = "p1"
 
@@ -143,7 +143,7 @@ def predict_target(tm: TargetModel, mean: Array, cov: Array, controls: Array, mo
     """Step 5: predicted target means (T, 6) and covariances over the horizon (eq. state_prediction).
 
     Two zero-input variants, on purpose: "cv" is the fallback when the target's goal is unknown
-    (ARCHITECTURE "Target motion model"): a target that keeps its speed, so the drag goes and Q
+    (docs/architecture.md "Target motion model"): a target that keeps its speed, so the drag goes and Q
     is inflated 4x for the unmodelled manoeuvres; "zero_input" is the paper's prediction with
     u = 0 in the model as it is (drag and Q kept), the ablation that loses the target.
     """

@@ -1,4 +1,4 @@
-"""The one wire schema: every payload that crosses a process over Zenoh (ARCHITECTURE, "Wire contract").
+"""The one wire schema: every payload that crosses a process over Zenoh (docs/architecture.md, "Wire contract").
 
 Every message is a frozen pydantic model with ``extra="forbid"`` and finite
 numbers only, and carries
@@ -133,7 +133,7 @@ class Plan(_Message):
     step: Step
     positions_enu: Annotated[tuple[Vec3, ...], Field(min_length=1, max_length=100)]
     velocities_enu: Annotated[tuple[Vec3, ...], Field(min_length=1, max_length=100)]
-    solve_status: Literal["optimal", "time_limit", "infeasible", "error", "shifted", "hold"]
+    solve_status: Literal["optimal", "time_limit", "recovery", "infeasible", "error", "shifted", "hold"]
     solve_time_s: NonNeg
     predicted: bool = False  # True when this is the previous plan shifted, not a fresh solve
 

@@ -1,6 +1,6 @@
 """The per-drone companion service: the asyncio shell that moves bytes and time for the step machine.
 
-The step protocol (ARCHITECTURE steps 2–6) is `companion.step.StepMachine`, sans-I/O. This
+The step protocol (docs/architecture.md "One planning step", 2–6) is `companion.step.StepMachine`, sans-I/O. This
 shell feeds it decoded Zenoh samples, liveliness, ticks and solver answers, and carries out
 its actions: publish, solve in the worker process, fly the adopted plan, log the finished
 step, wake it at its deadlines. Tasks (one TaskGroup): the setpoint loop (≥ 20 Hz,

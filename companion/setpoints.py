@@ -1,4 +1,4 @@
-"""Flying the adopted plan (ARCHITECTURE step 7): engage sequence, safety supervisor, one setpoint out.
+"""Flying the adopted plan (docs/architecture.md "One planning step", 7): engage sequence, safety supervisor, one setpoint out.
 
 `Flight.tick` runs at the stream's rate (≥ 20 Hz) and once more as soon as a plan is adopted:
 without that extra pass a lock-step bridge whose step takes less wall time than the stream's

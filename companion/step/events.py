@@ -111,7 +111,7 @@ class Solve:
 
 @dataclass(frozen=True)
 class Adopt:
-    """A new plan to fly (ARCHITECTURE step 7); `controls` of a fresh solve, None for shifted and hold plans."""
+    """A new plan to fly (docs/architecture.md "One planning step", 7); `controls` of a fresh solve, None for shifted and hold plans."""
 
     step: int
     plan: schema.Plan

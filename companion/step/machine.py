@@ -1,4 +1,4 @@
-"""One agent's planning step as a sans-I/O state machine (ARCHITECTURE "One planning step", steps 2–6).
+"""One agent's planning step as a sans-I/O state machine (docs/architecture.md "One planning step", 2–6).
 
 Inputs (`companion.step.events`): a tick per step, radar reports, peers' estimates and plans,
 liveliness join/leave, solver answers, wake-ups; operator commands through `command`. Answers
@@ -471,7 +471,7 @@ class StepMachine:
         return peers
 
     def _solve_p3(self, cur: _Step, now: float, out: list[Action]) -> None:
-        """Step 6: P3 with the peers' plans (ARCHITECTURE: sequential planning)."""
+        """Step 6: P3 with the peers' plans (docs/architecture.md "One planning step", 6)."""
         assert cur.prediction is not None and cur.slot is not None
         cur.record["plan_wait_s"] = now - cur.mark
         peers = self._peer_plans(cur)
@@ -488,7 +488,7 @@ class StepMachine:
             pipeline.shifted_controls(self.my_controls, self.ps.horizon)), deadline))
 
     def _planned(self, cur: _Step, now: float, result: Any, error: str | None, out: list[Action]) -> None:
-        """The P3 answer, or the fallback: the previous plan shifted, else hold (ARCHITECTURE "One planning step")."""
+        """The P3 answer, or the fallback: the previous plan shifted, else hold (docs/architecture.md "One planning step")."""
         T = self.ps.horizon
         if error is None and not isinstance(result, pipeline.P3Outcome):
             error = f"not a P3 answer: {type(result).__name__}"

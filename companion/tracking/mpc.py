@@ -12,7 +12,7 @@ QP over the N commands u_0..u_{N−1} (3 each) and one slack s ≥ 0:
          lo − s ≤ p_{i+1} ≤ hi + s  (geofence with margin, floor, one face of each near keep-out box).
 The states are eliminated (condensed), so the QP is dense and small; its matrices depend on the
 parameters (x_0, references, stage weights, u_{−1}) and its bounds change per solve: compiled
-once per model, numbers changed per solve (STYLE 6). Positions are soft (s), so a vehicle that
+once per model, numbers changed per solve (docs/architecture.md "Code rules": build once, solve many). Positions are soft (s), so a vehicle that
 starts outside its box still gets a solution that heads back in.
 """
 from __future__ import annotations
