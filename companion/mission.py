@@ -266,6 +266,24 @@ class ZenohIn(Strict):
     tls_dir: str | None = None
 
 
+class TrackerIn(Strict):
+    """`[tracker]`: the plan tracker (docs/tracker.md); off, the stream holds the plan's next velocity for the step."""
+
+    enabled: bool = D.TRACKER_ENABLED
+    feedforward: bool = D.TRACKER_FEEDFORWARD  # velocity + acceleration to the autopilot; false: velocity only
+    #: the autopilot's closed velocity loop per flavour: time constant (s) and acceleration limit (m/s²)
+    tau_px4_s: Annotated[float, Field(gt=0, le=5, allow_inf_nan=False)] = D.TRACKER_TAU_PX4_S
+    tau_ardupilot_s: Annotated[float, Field(gt=0, le=5, allow_inf_nan=False)] = D.TRACKER_TAU_ARDUPILOT_S
+    a_max_px4_m_s2: Annotated[float, Field(gt=0, le=100, allow_inf_nan=False)] = D.TRACKER_A_MAX_PX4_M_S2
+    a_max_ardupilot_m_s2: Annotated[float, Field(gt=0, le=100, allow_inf_nan=False)] = D.TRACKER_A_MAX_ARDUPILOT_M_S2
+    budget_s: Annotated[float, Field(gt=0, le=1, allow_inf_nan=False)] = D.TRACKER_BUDGET_S  # wall time per solve
+
+    def loop(self, flavour: str) -> tuple[float, float]:
+        """(τ s, a_max m/s²) of this flavour's velocity loop."""
+        return (self.tau_ardupilot_s, self.a_max_ardupilot_m_s2) if flavour == "ardupilot" else \
+            (self.tau_px4_s, self.a_max_px4_m_s2)
+
+
 class AgentConfigIn(Strict):
     """`config/agents/agentN.toml`: what differs per drone.
 
@@ -294,6 +312,7 @@ class AgentConfigIn(Strict):
     fuse_window_s: Annotated[float, Field(gt=0, le=10, allow_inf_nan=False)] = 0.3  # real time: peers' estimates are awaited this long after the step starts
     autostart: bool = True  # engage without waiting for an operator command
     seed: Annotated[int, Field(ge=0)] = 0  # this drone's particle filter
+    tracker: TrackerIn = TrackerIn()  # flying the plan between the steps
 
     @field_validator("mavlink_url")
     @classmethod

@@ -207,6 +207,7 @@ class Companion:
             elif isinstance(a, Adopt):
                 # the new plan's setpoint goes out before step_done lets a lock-step bridge advance
                 if self.flight is not None:
+                    self.flight.adopt(a)
                     self.flight.tick()
             elif isinstance(a, StepDone):
                 self._step_done(a)
@@ -294,7 +295,7 @@ class Companion:
     async def setpoint_loop(self) -> None:
         assert self.link is not None
         self.flight = Flight(self.link, self.machine, self.clock.now, self.mission.safety.takeoff_altitude_m,
-                             self._event)
+                             self._event, self.cfg.tracker, self.mission.dt_s, self.sim_clock and self.cfg.lockstep)
         period = 1.0 / self.cfg.setpoint_rate_hz
         next_t = time.monotonic()
         if self.cfg.autostart:

@@ -6,11 +6,18 @@ period advanced on a setpoint one or two steps old, and the vehicle's offboard t
 time) dropped it to HOLD. The engage machine (`companion.engage`) and the supervisor
 (`companion.safety`, held by the step machine) decide; this module only moves their commands
 to the autopilot link. Mode commands may retry for seconds, so they run as tasks.
+
+The plan tracker (`companion.tracking.tracker`, docs/tracker.md) turns each adopted plan into the
+setpoint at each tick; the supervisor checks it like any other, and without the tracker (off, not
+built, a failed or overrun solve) the stream holds the plan's next velocity v_{t+1}. In lock-step
+SITL the bridge flies a whole step on the last setpoint it has, so the tracker's commands there are
+held per step (stage Δt) and velocity only.
 """
 from __future__ import annotations
 
 import asyncio
 import time
+from collections import Counter
 from collections.abc import Callable
 from typing import Any
 
@@ -18,15 +25,19 @@ import numpy as np
 
 from companion.autopilot import AutopilotLink
 from companion.engage import Ack, EngageMachine, Phase, Telemetry
+from companion.mission import TrackerIn
 from companion.safety import Mode
+from companion.step.events import Adopt
 from companion.step.machine import StepMachine
+from companion.tracking.reference import follow_error
+from companion.tracking.tracker import PlanTracker, Setpoint
 
 EventFn = Callable[..., None]  # (category, text, severity=...)
 
 
 class Flight:
     def __init__(self, link: AutopilotLink, machine: StepMachine, now: Callable[[], float], takeoff_altitude_m: float,
-                 event: EventFn) -> None:
+                 event: EventFn, tracker: TrackerIn | None = None, dt_s: float = 1.0, lockstep: bool = False) -> None:
         self.link, self.machine, self.now = link, machine, now
         self.takeoff_altitude_m = takeoff_altitude_m
         self.event = event
@@ -34,6 +45,8 @@ class Flight:
         self.gaps: list[float] = []  # wall seconds between consecutive setpoints, since the last `take_gaps`
         self._last_sent: float | None = None
         self._tasks: set[asyncio.Task[Any]] = set()
+        self.track = FlightTracker(tracker if tracker is not None else TrackerIn(enabled=False), dt_s, lockstep,
+                                   machine.safety.limits, event)
 
     def _spawn(self, coro: Any) -> None:
         task = asyncio.get_running_loop().create_task(coro)
@@ -55,35 +68,46 @@ class Flight:
                 self.event("safety" if e.phase == "failed" else "info", f"engage {e.phase}: {e.message}",
                            severity="error" if e.phase == "failed" else "info")
         pos = st.position_enu_m if st.position_enu_m is not None else np.zeros(3)
-        d = self.machine.supervise(now, pos, st.heartbeat_time)
+        tsp = None
+        if self.engage is not None and self.engage.phase is Phase.TRACKING and st.flavour is not None:
+            tsp = self.track.setpoint(now, st.flavour, st.state_enu, st.position_time)
+        d = self.machine.supervise(now, pos, st.heartbeat_time, self.track.velocity(tsp))
         for ev in d.events:
             self.event("safety", f"{ev.old} -> {ev.new}: {ev.reason}",
                        severity="warning" if ev.new in ("hold", "stopped", "return", "land") else "info")
             self._spawn(self._on_mode_change(d.mode))
-        sp = None
+        sp = acc = None
         if self.engage is not None and self.engage.wants_stream and d.mode in (Mode.TRACKING, Mode.HOLD):
             if self.engage.phase is Phase.TRACKING:
                 sp = d.setpoint_enu_m_s
+                if d.mode is Mode.TRACKING and not d.clamped:
+                    acc = self.track.acceleration(tsp)
             elif self.engage.phase in (Phase.PRE_STREAM, Phase.SET_OFFBOARD):
                 sp = np.zeros(3)
         if sp is not None and not np.all(np.isfinite(sp)):
             self.event("error", f"non-finite setpoint {sp} replaced by zero velocity", severity="error")
-            sp = np.zeros(3)
+            sp, acc = np.zeros(3), None
         if sp is None:
             self._last_sent = None
             return
-        self.link.send_velocity_enu(sp)
+        self.link.send_setpoint_enu(sp, acc)
         w = time.monotonic()
         if self._last_sent is not None:
             self.gaps.append(w - self._last_sent)
         self._last_sent = w
 
+    def adopt(self, a: Adopt) -> None:
+        """A plan adopted (its Adopt action, before the tick that streams it)."""
+        self.track.adopt(a, self.link.state.flavour)
+
     def take_gaps(self) -> dict[str, Any]:
-        """The stream's gaps since the last call, as step-log fields (every gap: a true p99 over a run)."""
+        """The stream's step-log fields since the last call: its gaps (every gap: a true p99 over a run) and the
+        tracker's (plan-following error at this step's start, setpoints by source, solve times)."""
         gaps, self.gaps = np.asarray(self.gaps, float), []
+        out = self.track.take_log()
         if not gaps.size:
-            return {}
-        return {"setpoint_gap_p50_s": float(np.percentile(gaps, 50)), "setpoint_gap_max_s": float(gaps.max()),
+            return out
+        return {**out, "setpoint_gap_p50_s": float(np.percentile(gaps, 50)), "setpoint_gap_max_s": float(gaps.max()),
                 "setpoint_gaps_ms": [round(1e3 * g, 2) for g in gaps.tolist()], "setpoints": int(gaps.size)}
 
     def operator_engaged(self) -> None:
@@ -117,3 +141,107 @@ class Flight:
         self.event("safety", f"autopilot {action[0]} {'accepted' if res.accepted else 'refused: ' + res.reason}",
                    severity="info" if res.accepted else "error")
         self.engage = None
+
+
+class FlightTracker:
+    """The plan tracker in the stream: built once the flavour is known, fed each adopted plan, asked each tick.
+
+    Off (`enabled = false`) or unavailable, `setpoint` is None and the supervisor checks the plan's next
+    velocity as without it. The plan-following error at each step start is measured either way.
+    """
+
+    def __init__(self, cfg: TrackerIn, dt_s: float, lockstep: bool, safety_limits: Any, event: EventFn) -> None:
+        self.cfg, self.dt_s, self.lockstep, self.event = cfg, dt_s, lockstep, event
+        self.safety_limits = safety_limits
+        self.tracker: PlanTracker | None = None
+        self._built_for: str | None = None
+        self._last_plan: tuple[float, Any] | None = None  # (t_plan, positions (T, 3)) of the plan flown so far
+        self._follow_error: float | None = None
+        self.sources: Counter[str] = Counter()  # setpoints by source ("mpc", "hold: <why>") since take_log
+        self.solve_ms: list[float] = []
+        self.cpu_s = 0.0
+
+    def _build(self, flavour: str) -> PlanTracker | None:
+        if not self.cfg.enabled:
+            return None
+        if self._built_for == flavour:
+            return self.tracker
+        from companion.tracking.mpc import LoopModel
+        from companion.tracking.tracker import TrackerConfig, TrackerLimits
+
+        tau, a_max = self.cfg.loop(flavour)
+        # lock-step: the bridge flies a whole step on the setpoint it has, so plan commands held per step
+        stages = dict(horizon=3, stage_s=self.dt_s, held_stages=True, knot_decay=0.01) if self.lockstep else {}
+        w0 = time.monotonic()
+        self.tracker = PlanTracker(TrackerConfig(model=LoopModel(tau_s=tau, a_max_m_s2=a_max),
+                                                 budget_s=self.cfg.budget_s, **stages),  # type: ignore[arg-type]
+                                   TrackerLimits.from_safety(self.safety_limits))
+        self._built_for = flavour
+        why = self.tracker.unavailable
+        self.event("info" if why is None else "error",
+                   f"plan tracker ({flavour}: tau {tau} s, a_max {a_max} m/s2) "
+                   + (f"built in {time.monotonic() - w0:.2f} s" if why is None else f"unavailable: {why}"),
+                   severity="info" if why is None else "warning")
+        return self.tracker
+
+    def adopt(self, a: Adopt, flavour: str | None) -> None:
+        plan = a.plan
+        t, positions = float(plan.time_pertaining), np.asarray(plan.positions_enu, float)
+        if a.start_state_enu is None or positions.ndim != 2 or positions.shape[1] != 3:
+            return
+        state = np.asarray(a.start_state_enu, float)
+        if self._last_plan is not None:
+            t0, before = self._last_plan
+            self._follow_error = follow_error(t0, self.dt_s, before, t, state[0:3])
+        self._last_plan = (t, positions)
+        tr = self._build(flavour) if flavour is not None else None
+        if tr is not None:
+            try:
+                tr.adopt(t, self.dt_s, state, positions, np.asarray(plan.velocities_enu, float))
+            except ValueError as exc:  # the stream holds the plan's next velocity until the next plan
+                tr.drop()
+                self.event("error", f"plan tracker: plan of step {a.step} not adopted: {exc}", severity="warning")
+
+    def setpoint(self, now: float, flavour: str, state: Any, position_time: float | None) -> Setpoint | None:
+        """The tracker's setpoint at `now` from the last telemetry, extrapolated to `now` in real time (in
+        lock-step simulated time stands while the team works, and the telemetry is the step's)."""
+        tr = self._build(flavour)
+        if tr is None or state is None:
+            return None
+        x = np.array(state, float)
+        if not self.lockstep and position_time is not None:
+            x[0:3] += min(max(0.0, now - position_time), 0.5) * x[3:6]
+        c0 = time.thread_time()
+        tsp = tr.setpoint(now, x)
+        self.cpu_s += time.thread_time() - c0
+        if tsp is not None:
+            self.sources["mpc" if tsp.source == "mpc" else f"hold: {tsp.reason.split(':')[0][:40]}"] += 1
+            if tsp.solve_time_s > 0:
+                self.solve_ms.append(1e3 * tsp.solve_time_s)
+        return tsp
+
+    def feedforward(self, tsp: Setpoint | None) -> bool:
+        return tsp is not None and self.cfg.feedforward and not self.lockstep and tsp.source == "mpc" \
+            and tsp.feedforward_velocity_enu_m_s is not None and tsp.acceleration_enu_m_s2 is not None
+
+    def velocity(self, tsp: Setpoint | None) -> Any:
+        """What the supervisor checks: the tracker's velocity (feedforward's with it), None: the plan's next."""
+        if tsp is None:
+            return None
+        return tsp.feedforward_velocity_enu_m_s if self.feedforward(tsp) else tsp.velocity_enu_m_s
+
+    def acceleration(self, tsp: Setpoint | None) -> Any:
+        return tsp.acceleration_enu_m_s2 if self.feedforward(tsp) else None
+
+    def take_log(self) -> dict[str, Any]:
+        out: dict[str, Any] = {"tracker": "off" if not self.cfg.enabled else
+                               "unavailable" if self.tracker is not None and self.tracker.unavailable else "on"}
+        if self._follow_error is not None:
+            out["plan_follow_error_m"] = round(self._follow_error, 4)
+        if self.sources:
+            out["tracker_sources"] = dict(self.sources)
+        if self.solve_ms:
+            out["tracker_solve_ms"] = [round(v, 3) for v in self.solve_ms]
+            out["tracker_cpu_s"] = round(self.cpu_s, 6)
+        self._follow_error, self.sources, self.solve_ms, self.cpu_s = None, Counter(), [], 0.0
+        return out

@@ -98,6 +98,7 @@ class Adopt:
     step: int
     plan: schema.Plan
     controls: Array | None
+    start_state_enu: Array | None = None  # the state [p, v] the plan was made from, at its step start
 
 
 @dataclass(frozen=True)

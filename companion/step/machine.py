@@ -176,9 +176,13 @@ class StepMachine:
             self._event(out, now, "safety", f"operator {cmd.command}", "warning")
         return ok, reason, out
 
-    def supervise(self, now: float, position_enu_m: Array, heartbeat_time: float | None) -> SafetyDecision:
-        """One pass of the safety supervisor over the step's state (`now` on the mission clock)."""
+    def supervise(self, now: float, position_enu_m: Array, heartbeat_time: float | None,
+                  plan_velocity_enu_m_s: Array | None = None) -> SafetyDecision:
+        """One pass of the safety supervisor over the step's state (`now` on the mission clock); the velocity
+        to check is `plan_velocity_enu_m_s` (the plan tracker's), by default the plan's next velocity."""
         plan_v = None if self.my_plan is None else np.asarray(self.my_plan.velocities_enu[0])
+        if plan_v is not None and plan_velocity_enu_m_s is not None:
+            plan_v = np.asarray(plan_velocity_enu_m_s, float)
         return self.safety.update(SafetyInputs(
             now=now, position_enu_m=position_enu_m, plan_velocity_enu_m_s=plan_v, plan_time=self.my_plan_time,
             estimate_time=self.fused_time, last_peer_message_time=self.last_peer_time,
@@ -251,7 +255,7 @@ class StepMachine:
                                positions_enu=tuple(map(tuple, np.tile(state[0:3], (T, 1)))),
                                velocities_enu=tuple(map(tuple, np.zeros((T, 3)))), solve_status="hold", solve_time_s=0.0)
             out.append(Publish("plan", plan))
-            out.append(Adopt(tick.step, plan, None))
+            out.append(Adopt(tick.step, plan, None, state))
             self.my_plan, self.my_plan_time, self.fused_time = plan, tick.t, tick.t
             self.last_step = tick.step
             out.append(StepDone(tick.step, 0.0, None))
@@ -475,7 +479,7 @@ class StepMachine:
                            velocities_enu=tuple(map(tuple, velocities)), solve_status=status,
                            solve_time_s=solve_time, predicted=status == "shifted")
         out.append(Publish("plan", plan))
-        out.append(Adopt(cur.step, plan, self.my_controls if usable else None))
+        out.append(Adopt(cur.step, plan, self.my_controls if usable else None, cur.state))
         self.my_plan, self.my_plan_time = plan, cur.t
         cur.record.update(status=status, solver_s=solve_time, peers=list(cur.peers), late_peers=cur.late_peers,
                           objective=result.objective if usable else None)

@@ -176,3 +176,36 @@ class VelocityLoopMpc:
         states = np.asarray(self._predict(x, par), float)  # (6, N)
         U = x[:3 * N].reshape(N, 3)
         return MpcSolution(True, "optimal", dt, U, states[0:3].T.copy(), states[3:6].T.copy(), float(x[-1]))
+
+
+def held_response(model: LoopModel, state: Array, command: Array, duration_s: float, substep_s: float = 0.02) -> Array:
+    """Position after holding `command` for `duration_s` from `state` [p, v]: the lag with the acceleration
+    limit on the norm (which the QP's linear model leaves out), integrated in substeps."""
+    n = max(1, math.ceil(duration_s / substep_s - 1e-9))
+    h = duration_s / n
+    keep = 1.0 - math.exp(-h / model.tau_s)
+    p, v, u = np.array(state[0:3], float), np.array(state[3:6], float), np.asarray(command, float)
+    for _ in range(n):
+        dv = (u - v) * keep
+        a = float(np.linalg.norm(dv)) / h
+        if a > model.a_max_m_s2:
+            dv *= model.a_max_m_s2 / a
+        v_new = v + dv
+        p += 0.5 * h * (v + v_new)
+        v = v_new
+    return p
+
+
+def shoot_held_command(model: LoopModel, state: Array, target_enu_m: Array, command: Array, duration_s: float,
+                       lo: Array, hi: Array, iterations: int = 8) -> Array:
+    """The command that, held for `duration_s`, ends at `target_enu_m` under `held_response` (within [lo, hi]):
+    the QP's first command corrected for the acceleration limit. Secant steps on the unsaturated slope
+    ∂p/∂u = h − τ(1 − e^{−h/τ}), which is the saturated one's upper bound, so the steps do not overshoot."""
+    slope = duration_s - model.tau_s * (1.0 - math.exp(-duration_s / model.tau_s))
+    u = np.clip(np.asarray(command, float), lo, hi)
+    for _ in range(iterations):
+        miss = np.asarray(target_enu_m, float) - held_response(model, state, u, duration_s)
+        if float(np.max(np.abs(miss))) < 1e-3:
+            break
+        u = np.clip(u + miss / slope, lo, hi)
+    return u

@@ -86,3 +86,12 @@ class PlanProfile:
         pos = np.where(after, self.positions[-1] + (t - self.knot_times()[-1])[:, None] * self.velocities[-1], pos)
         vel = np.where(after, self.velocities[-1], vel)
         return pos, vel
+
+
+def follow_error(t_plan: float, dt_s: float, positions: Array, t: float, position_enu_m: Array) -> float | None:
+    """‖p − p_plan(t)‖ of a plan made at `t_plan` (`positions` (T, 3) at t_plan + kΔt, k = 1..T) when `t` is one
+    of its boundaries, else None: the plan-following error at a step boundary, with or without the tracker."""
+    k = round((t - t_plan) / dt_s)
+    if k < 1 or k > len(positions) or abs(t_plan + k * dt_s - t) > 0.25 * dt_s:
+        return None
+    return float(np.linalg.norm(np.asarray(position_enu_m, float) - np.asarray(positions, float)[k - 1]))

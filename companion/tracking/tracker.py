@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
-from companion.tracking.mpc import LoopModel, MpcSolution, MpcWeights, VelocityLoopMpc
+from companion.tracking.mpc import LoopModel, MpcSolution, MpcWeights, VelocityLoopMpc, shoot_held_command
 from companion.tracking.reference import PlanProfile
 
 Array = NDArray[np.float64]
@@ -36,6 +36,12 @@ class TrackerConfig:
     budget_s: float = 0.025  # a solve over this (wall time; half the 20 Hz period) is discarded: hold v_{t+1}
     weights: MpcWeights = field(default_factory=MpcWeights)
     qp_solver: str = "daqp"
+    #: the autopilot holds each command for a whole stage (lock-step SITL: stage = Δt): the first command is
+    #: corrected by shooting over the loop model with its acceleration limit (`mpc.shoot_held_command`)
+    held_stages: bool = False
+    #: weight of the plan's j-th boundary ahead: knot × knot_decay^j (below 1: the next boundary first, as when
+    #: every plan is made from the state measured at its boundary and commands are held per step)
+    knot_decay: float = 1.0
 
     def __post_init__(self) -> None:
         if not (self.budget_s > 0 and math.isfinite(self.budget_s)):
@@ -112,6 +118,10 @@ class PlanTracker:
         self.profile, self._plan = new, new
         return err
 
+    def drop(self) -> None:
+        """Forget the plan (one that could not be adopted): `setpoint` is None until the next `adopt`."""
+        self.profile = self._plan = None
+
     def follow_error(self, t: float, position_enu_m: Array) -> float | None:
         """‖p − p_plan(t)‖ when `t` is one of the adopted plan's boundaries after its start, else None."""
         prof = self._plan
@@ -147,8 +157,9 @@ class PlanTracker:
         times = now + h * np.arange(1, N + 1)
         ref_p, ref_v = prof.sample(times)
         w = np.full(N, float(cfg.weights.position))
-        for tk in prof.knot_times()[1:]:
-            w += cfg.weights.knot * np.maximum(0.0, 1.0 - np.abs(times - tk) / h)
+        ahead = [tk for tk in prof.knot_times()[1:] if tk > now + 1e-9]
+        for j, tk in enumerate(ahead):
+            w += cfg.weights.knot * cfg.knot_decay ** j * np.maximum(0.0, 1.0 - np.abs(times - tk) / h)
         lo, hi = self._box(x[0:3], ref_p[-1])
         u_prev = self._u_prev if self._u_prev is not None else x[3:6]
         t0 = self._timer()
@@ -159,6 +170,12 @@ class PlanTracker:
         if elapsed > cfg.budget_s:
             return self._hold(hold, f"overrun: {1e3 * elapsed:.1f} ms > {1e3 * cfg.budget_s:.1f} ms budget", elapsed)
         u0 = sol.commands[0]
+        if cfg.held_stages:
+            m = cfg.model
+            vx = min(m.v_max_h_m_s * math.cos(math.pi / 8), self.limits.v_max_m_s)
+            vz = (min(m.v_max_down_m_s, self.limits.v_max_m_s), min(m.v_max_up_m_s, self.limits.v_max_m_s))
+            u0 = shoot_held_command(m, x, sol.positions[0], u0, h, np.array([-vx, -vx, -vz[0]]),
+                                    np.array([vx, vx, vz[1]]))
         v1 = sol.velocities[0]
         acc = (v1 - x[3:6]) / h
         self._u_prev = u0.copy()
