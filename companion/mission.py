@@ -269,14 +269,13 @@ class ZenohIn(Strict):
 class TrackerIn(Strict):
     """`[tracker]`: the plan tracker (docs/tracker.md); off, the stream holds the plan's next velocity for the step."""
 
-    enabled: bool = D.TRACKER_ENABLED
+    enabled: bool = D.TRACKER_ENABLED  # false: stream the plan's next velocity v_{t+1} for the whole step
     feedforward: bool = D.TRACKER_FEEDFORWARD  # velocity + acceleration to the autopilot; false: velocity only
-    #: the autopilot's closed velocity loop per flavour: time constant (s) and acceleration limit (m/s²)
-    tau_px4_s: Annotated[float, Field(gt=0, le=5, allow_inf_nan=False)] = D.TRACKER_TAU_PX4_S
-    tau_ardupilot_s: Annotated[float, Field(gt=0, le=5, allow_inf_nan=False)] = D.TRACKER_TAU_ARDUPILOT_S
-    a_max_px4_m_s2: Annotated[float, Field(gt=0, le=100, allow_inf_nan=False)] = D.TRACKER_A_MAX_PX4_M_S2
-    a_max_ardupilot_m_s2: Annotated[float, Field(gt=0, le=100, allow_inf_nan=False)] = D.TRACKER_A_MAX_ARDUPILOT_M_S2
-    budget_s: Annotated[float, Field(gt=0, le=1, allow_inf_nan=False)] = D.TRACKER_BUDGET_S  # wall time per solve
+    tau_px4_s: Annotated[float, Field(gt=0, le=5, allow_inf_nan=False)] = D.TRACKER_TAU_PX4_S  # PX4's velocity-loop time constant
+    tau_ardupilot_s: Annotated[float, Field(gt=0, le=5, allow_inf_nan=False)] = D.TRACKER_TAU_ARDUPILOT_S  # ArduCopter's
+    a_max_px4_m_s2: Annotated[float, Field(gt=0, le=100, allow_inf_nan=False)] = D.TRACKER_A_MAX_PX4_M_S2  # PX4's acceleration limit
+    a_max_ardupilot_m_s2: Annotated[float, Field(gt=0, le=100, allow_inf_nan=False)] = D.TRACKER_A_MAX_ARDUPILOT_M_S2  # ArduCopter's
+    budget_s: Annotated[float, Field(gt=0, le=1, allow_inf_nan=False)] = D.TRACKER_BUDGET_S  # wall time per solve; over it: hold v_{t+1}
 
     def loop(self, flavour: str) -> tuple[float, float]:
         """(τ s, a_max m/s²) of this flavour's velocity loop."""

@@ -188,3 +188,85 @@ def test_tracker_builds_and_solves_in_the_lean_install(tmp_path: object) -> None
     assert res.stdout.split()[-1] == "mpc", res.stdout
     assert not log.exists(), log.read_text()
     assert "casadi" not in NOT_ON_THE_DRONE
+
+
+# ---------------------------------------------------------------- lock-step: one command held per step
+def _fly_held(seed: int, vehicle_tau_s: float, tracked: bool) -> np.ndarray:
+    """Lock-step SITL's plant: each step's plan is made from the measured state and its one setpoint is held by
+    the emulated PX4 vehicle for the whole step (the bridge flies the step on the last setpoint it has)."""
+    from companion.bench.tracker import plan_from
+    from companion.frames import enu_to_ned, ned_to_enu
+    from sim_bridge.vehicle import Mode, Vehicle, VehicleConfig
+
+    spec = FlightSpec(seed=seed)
+    rng = np.random.default_rng(seed)
+    veh = Vehicle(VehicleConfig(Flavour.PX4, tau_s=vehicle_tau_s))
+    veh.start_airborne(30.0)
+    veh.setpoint(0.0, np.zeros(3), None)
+    veh.set_mode(0.0, Mode.OFFBOARD)
+    tr = PlanTracker(TrackerConfig(model=LoopModel(tau_s=0.3), horizon=3, stage_s=1.0, held_stages=True,
+                                   knot_decay=0.01), TrackerLimits.from_safety(spec.safety), timer=lambda: 0.0)
+    v_goal, errors, planned = np.zeros(3), [], None
+    for k in range(40):
+        x = np.concatenate([ned_to_enu(veh.position_ned), ned_to_enu(veh.velocity_ned)])
+        if planned is not None:
+            errors.append(float(np.linalg.norm(x[0:3] - planned)))
+        v_goal = np.clip(v_goal + rng.normal(0.0, [2.0, 2.0, 0.5]), -12, 12) * np.array([1.0, 1.0, 0.3])
+        ps, vs = plan_from(x, v_goal, spec)
+        planned = ps[0]
+        tr.adopt(float(k), 1.0, x, ps, vs)
+        sp = tr.setpoint(float(k), x)
+        assert sp is not None
+        v = sp.velocity_enu_m_s if tracked else vs[0]
+        for i in range(1, 11):
+            veh.setpoint(k + 0.1 * (i - 1), enu_to_ned(v), None)
+            veh.advance(k + 0.1 * i)
+    return np.asarray(errors)
+
+
+@pytest.mark.parametrize("vehicle_tau_s", [0.3, 0.45])
+def test_held_commands_reach_the_next_planned_position_where_holding_v_next_does_not(vehicle_tau_s: float) -> None:
+    held = np.concatenate([_fly_held(s, vehicle_tau_s, False) for s in (1, 2)])
+    tracked = np.concatenate([_fly_held(s, vehicle_tau_s, True) for s in (1, 2)])
+    assert np.percentile(held, 95) > 1.5  # the lag leaves v_{t+1} held for a step well short of p_{t+1}
+    assert np.percentile(tracked, 95) <= 0.5 * (1 + (vehicle_tau_s > 0.3))  # slower than modelled: looser
+    assert np.percentile(tracked, 95) < 0.3 * np.percentile(held, 95)
+
+
+def test_follow_error_is_measured_at_the_boundaries_only() -> None:
+    from companion.tracking.reference import follow_error
+
+    ps = np.array([[1.0, 0.0, 0.0], [2.0, 0.0, 0.0]])
+    assert follow_error(10.0, 1.0, ps, 11.0, np.array([1.0, 3.0, 4.0])) == pytest.approx(5.0)
+    assert follow_error(10.0, 1.0, ps, 12.0, np.array([2.0, 0.0, 0.0])) == pytest.approx(0.0)
+    assert follow_error(10.0, 1.0, ps, 10.0, np.zeros(3)) is None  # the plan's own start
+    assert follow_error(10.0, 1.0, ps, 13.0, np.zeros(3)) is None  # past its horizon
+    assert follow_error(10.0, 1.0, ps, 11.5, np.zeros(3)) is None  # between boundaries
+
+
+def test_flight_tracker_off_streams_nothing_of_its_own_but_measures_the_error() -> None:
+    from companion import schema
+    from companion.mission import TrackerIn
+    from companion.setpoints import FlightTracker
+    from companion.step.events import Adopt
+
+    events: list[str] = []
+    limits = SafetyLimits(v_max_m_s=20.0, geofence_min_enu_m=(0.0, 0.0, 0.0), geofence_max_enu_m=(300.0, 300.0, 100.0),
+                          min_altitude_m=5.0)
+
+    def plan(step: int, p: float) -> schema.Plan:
+        return schema.Plan(sender="1", time_pertaining=float(step), time_sent=float(step), step=step,
+                           positions_enu=((p + 1, 50.0, 30.0), (p + 2, 50.0, 30.0)),
+                           velocities_enu=((1.0, 0.0, 0.0), (1.0, 0.0, 0.0)), solve_status="optimal", solve_time_s=0.0)
+
+    for enabled in (False, True):
+        ft = FlightTracker(TrackerIn(enabled=enabled), 1.0, True, limits, lambda *a, **k: events.append(a[1]))
+        ft.adopt(Adopt(1, plan(1, 50.0), None, np.array([50.0, 50.0, 30.0, 1.0, 0.0, 0.0])), "px4")
+        ft.adopt(Adopt(2, plan(2, 51.5), None, np.array([51.5, 50.0, 30.0, 1.0, 0.0, 0.0])), "px4")
+        sp = ft.setpoint(2.0, "px4", np.array([51.5, 50.0, 30.0, 1.0, 0.0, 0.0]), 2.0)
+        log = ft.take_log()
+        assert log["plan_follow_error_m"] == pytest.approx(0.5)  # 51.5 against the first plan's 51
+        assert log["tracker"] == ("on" if enabled else "off")
+        assert (sp is None) is (not enabled)
+        assert ft.velocity(sp) is None if not enabled else ft.velocity(sp) is not None
+        assert ft.acceleration(sp) is None  # lock-step: velocity only
