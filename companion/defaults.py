@@ -48,12 +48,13 @@ AIRFRAME_A_MAX_M_S2 = 8.0
 MAVLINK_API_PORT_BASE = 14540
 MAVLINK_GCS_PORT = 14550
 ZENOH_PORT_BASE = 7447
-#: the plan tracker (companion.tracking, docs/tracker.md): on, with feedforward where the autopilot takes it; the
-#: autopilot's closed velocity loop per flavour (time constant, acceleration limit), as the emulated vehicles'
-TRACKER_ENABLED = True
+#: the plan tracker (companion.tracking, docs/tracker.md), with feedforward where the autopilot takes it; the
+#: autopilot's closed velocity loop per flavour (time constant, acceleration limit) as the emulated vehicles'
+TRACKER_ENABLED = False  # measured to slow the team: docs/tracker.md, "In the companion"
 TRACKER_FEEDFORWARD = True
 TRACKER_TAU_PX4_S = 0.3
 TRACKER_TAU_ARDUPILOT_S = 0.3
 TRACKER_A_MAX_PX4_M_S2 = 8.0
 TRACKER_A_MAX_ARDUPILOT_M_S2 = 8.0
 TRACKER_BUDGET_S = 0.025  # wall time per solve; a solve over it holds the plan's next velocity for that tick
+TRACKER_VELOCITY_WEIGHT = 0.05  # the MPC's own (companion.tracking.mpc.MpcWeights)

@@ -267,7 +267,7 @@ class ZenohIn(Strict):
 
 
 class TrackerIn(Strict):
-    """`[tracker]`: the plan tracker (docs/tracker.md); off, the stream holds the plan's next velocity for the step."""
+    """`[tracker]`: the plan tracker (docs/tracker.md); off (the default), the stream holds the plan's next velocity."""
 
     enabled: bool = D.TRACKER_ENABLED  # false: stream the plan's next velocity v_{t+1} for the whole step
     feedforward: bool = D.TRACKER_FEEDFORWARD  # velocity + acceleration to the autopilot; false: velocity only
@@ -275,6 +275,9 @@ class TrackerIn(Strict):
     tau_ardupilot_s: Annotated[float, Field(gt=0, le=5, allow_inf_nan=False)] = D.TRACKER_TAU_ARDUPILOT_S  # ArduCopter's
     a_max_px4_m_s2: Annotated[float, Field(gt=0, le=100, allow_inf_nan=False)] = D.TRACKER_A_MAX_PX4_M_S2  # PX4's acceleration limit
     a_max_ardupilot_m_s2: Annotated[float, Field(gt=0, le=100, allow_inf_nan=False)] = D.TRACKER_A_MAX_ARDUPILOT_M_S2  # ArduCopter's
+    #: weight of the planned velocities against the planned positions (MPC cost per stage; positions at the step
+    #: boundaries weigh 300, between them 0.1)
+    velocity_weight: Annotated[float, Field(ge=0, le=1e4, allow_inf_nan=False)] = D.TRACKER_VELOCITY_WEIGHT
     budget_s: Annotated[float, Field(gt=0, le=1, allow_inf_nan=False)] = D.TRACKER_BUDGET_S  # wall time per solve; over it: hold v_{t+1}
 
     def loop(self, flavour: str) -> tuple[float, float]:

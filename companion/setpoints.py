@@ -166,15 +166,16 @@ class FlightTracker:
             return None
         if self._built_for == flavour:
             return self.tracker
-        from companion.tracking.mpc import LoopModel
+        from companion.tracking.mpc import LoopModel, MpcWeights
         from companion.tracking.tracker import TrackerConfig, TrackerLimits
 
         tau, a_max = self.cfg.loop(flavour)
         # lock-step: the bridge flies a whole step on the setpoint it has, so plan commands held per step
+        weights = MpcWeights(velocity=self.cfg.velocity_weight)
         stages = dict(horizon=3, stage_s=self.dt_s, held_stages=True, knot_decay=0.01) if self.lockstep else {}
         w0 = time.monotonic()
         self.tracker = PlanTracker(TrackerConfig(model=LoopModel(tau_s=tau, a_max_m_s2=a_max),
-                                                 budget_s=self.cfg.budget_s, **stages),  # type: ignore[arg-type]
+                                                 budget_s=self.cfg.budget_s, weights=weights, **stages),  # type: ignore[arg-type]
                                    TrackerLimits.from_safety(self.safety_limits))
         self._built_for = flavour
         why = self.tracker.unavailable

@@ -202,4 +202,9 @@ def write_figures(rec: Recording, report: dict[str, Any], out_dir: str | Path) -
     plot_trajectories_3d(rec, paths[0], snapshot_step=snap)
     plot_top_down(rec, paths[1])
     plot_events(rec, report, paths[2])
+    if "plan_follow_error_m" in report["per_step"]:
+        from sim_bridge.report import plan_following
+
+        paths.append(out / "plan_following.png")
+        plan_following.plot(rec, report, paths[-1])
     return paths

@@ -4,7 +4,8 @@ Schema (`report_version` 1):
 - `summary`: steps, agents, mean_detections_per_step, mean_interference_per_step,
   mean_tracking_error_m, first_detection_step (null if never), first_detection_step_per_agent,
   mean_tracking_error_after_interception_m, solve_ms {median, p95, max},
-  target_landed_step, and `polytope` (the same counts with the paper's dodecahedron);
+  target_landed_step, `polytope` (the same counts with the paper's dodecahedron), and
+  `plan_follow_error_m` {all, per_agent: {id: {p50, p95, max, n}}} (`plan_following`);
 - `per_step`: detections per agent (true sphere), interference ordered pairs
   [i, j] = agent i inside agent j's R (agent ids), tracking error, solve_ms per
   agent, the polytope counts and the plan statuses.
@@ -20,6 +21,7 @@ from typing import Any
 import numpy as np
 
 from companion.core import metrics
+from sim_bridge.report import plan_following
 from sim_bridge.report.recording import Recording
 
 REPORT_VERSION = 1
@@ -76,6 +78,8 @@ def build_report(rec: Recording) -> dict[str, Any]:
         },
         "meta": rec.meta,
     }
+    follow = plan_following.plan_follow_errors(rec)
+    summary["plan_follow_error_m"] = plan_following.summary(rec, follow)
     per_step: dict[str, Any] = {
         "time_s": [round(k * rec.dt_s, 9) for k in range(rec.steps)],
         "agent_ids": ids,
@@ -86,6 +90,7 @@ def build_report(rec: Recording) -> dict[str, Any]:
         "polytope_detections": det_poly,
         "polytope_interference_pairs": int_poly,
         "plan_status": rec.plan_status,
+        "plan_follow_error_m": follow,
     }
     return {"report_version": REPORT_VERSION, "summary": summary, "per_step": per_step}
 

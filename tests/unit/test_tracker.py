@@ -191,9 +191,10 @@ def test_tracker_builds_and_solves_in_the_lean_install(tmp_path: object) -> None
 
 
 # ---------------------------------------------------------------- lock-step: one command held per step
-def _fly_held(seed: int, vehicle_tau_s: float, tracked: bool) -> np.ndarray:
+def _fly_held(seed: int, vehicle_tau_s: float, tracked: bool) -> tuple[np.ndarray, np.ndarray]:
     """Lock-step SITL's plant: each step's plan is made from the measured state and its one setpoint is held by
-    the emulated PX4 vehicle for the whole step (the bridge flies the step on the last setpoint it has)."""
+    the emulated PX4 vehicle for the whole step (the bridge flies the step on the last setpoint it has).
+    Returns the position and velocity errors at the boundaries against the plan's s_{t+1}."""
     from companion.bench.tracker import plan_from
     from companion.frames import enu_to_ned, ned_to_enu
     from sim_bridge.vehicle import Mode, Vehicle, VehicleConfig
@@ -206,14 +207,15 @@ def _fly_held(seed: int, vehicle_tau_s: float, tracked: bool) -> np.ndarray:
     veh.set_mode(0.0, Mode.OFFBOARD)
     tr = PlanTracker(TrackerConfig(model=LoopModel(tau_s=0.3), horizon=3, stage_s=1.0, held_stages=True,
                                    knot_decay=0.01), TrackerLimits.from_safety(spec.safety), timer=lambda: 0.0)
-    v_goal, errors, planned = np.zeros(3), [], None
+    v_goal, errors, v_errors, planned, planned_v = np.zeros(3), [], [], None, None
     for k in range(40):
         x = np.concatenate([ned_to_enu(veh.position_ned), ned_to_enu(veh.velocity_ned)])
-        if planned is not None:
+        if planned is not None and planned_v is not None:
             errors.append(float(np.linalg.norm(x[0:3] - planned)))
+            v_errors.append(float(np.linalg.norm(x[3:6] - planned_v)))
         v_goal = np.clip(v_goal + rng.normal(0.0, [2.0, 2.0, 0.5]), -12, 12) * np.array([1.0, 1.0, 0.3])
         ps, vs = plan_from(x, v_goal, spec)
-        planned = ps[0]
+        planned, planned_v = ps[0], vs[0]
         tr.adopt(float(k), 1.0, x, ps, vs)
         sp = tr.setpoint(float(k), x)
         assert sp is not None
@@ -221,16 +223,20 @@ def _fly_held(seed: int, vehicle_tau_s: float, tracked: bool) -> np.ndarray:
         for i in range(1, 11):
             veh.setpoint(k + 0.1 * (i - 1), enu_to_ned(v), None)
             veh.advance(k + 0.1 * i)
-    return np.asarray(errors)
+    return np.asarray(errors), np.asarray(v_errors)
 
 
 @pytest.mark.parametrize("vehicle_tau_s", [0.3, 0.45])
 def test_held_commands_reach_the_next_planned_position_where_holding_v_next_does_not(vehicle_tau_s: float) -> None:
-    held = np.concatenate([_fly_held(s, vehicle_tau_s, False) for s in (1, 2)])
-    tracked = np.concatenate([_fly_held(s, vehicle_tau_s, True) for s in (1, 2)])
-    assert np.percentile(held, 95) > 1.5  # the lag leaves v_{t+1} held for a step well short of p_{t+1}
+    runs = {m: [_fly_held(s, vehicle_tau_s, m) for s in (1, 2)] for m in (False, True)}
+    held, held_v = (np.concatenate([r[i] for r in runs[False]]) for i in (0, 1))
+    tracked, tracked_v = (np.concatenate([r[i] for r in runs[True]]) for i in (0, 1))
+    assert np.percentile(held, 95) > 1.5  # v_{t+1} held for a step ends ahead of the plan's p_t + Δt v_t
     assert np.percentile(tracked, 95) <= 0.5 * (1 + (vehicle_tau_s > 0.3))  # slower than modelled: looser
     assert np.percentile(tracked, 95) < 0.3 * np.percentile(held, 95)
+    # the price (docs/tracker.md): one held command cannot give both p_{t+1} and v_{t+1} of eq. agent_dynamics,
+    # whose position moves with v_t only; at p_{t+1} the vehicle keeps v_t and misses the planned velocity
+    assert np.percentile(tracked_v, 95) > 2 * np.percentile(held_v, 95)
 
 
 def test_follow_error_is_measured_at_the_boundaries_only() -> None:
