@@ -64,6 +64,8 @@ def test_report_schema_and_behaviour(short_run: tuple[Recording, dict[str, Any]]
     assert len(ps["detections"]) == 10 and all(len(r) == 3 for r in ps["detections"])
     assert len(ps["tracking_error_m"]) == 10 and np.asarray(ps["solve_ms"]).shape == (10, 3)
     assert s["plan_fallbacks"] == 0
+    # the in-process runner flies every plan exactly: no plan-following error (SITL's autopilots have one)
+    assert s["plan_follow_error_m"]["all"]["max"] < 1e-6 and len(ps["plan_follow_error_m"]) == 10
     # fail-safe (K = 5): the target lands only after 5 consecutive jammed steps, then descends
     k = s["target_landed_step"]
     # the team intercepts and tracks while the target flies P1 to its goal (after the fail-safe the
