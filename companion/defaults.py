@@ -58,3 +58,7 @@ TRACKER_A_MAX_PX4_M_S2 = 8.0
 TRACKER_A_MAX_ARDUPILOT_M_S2 = 8.0
 TRACKER_BUDGET_S = 0.025  # wall time per solve; a solve over it holds the plan's next velocity for that tick
 TRACKER_VELOCITY_WEIGHT = 0.05  # the MPC's own (companion.tracking.mpc.MpcWeights)
+#: a field radar's scan older than this at the step start is not used (s)
+RADAR_MAX_AGE_S = 1.0
+#: SITL's field radar path: companion i listens for its SAPIENT radar node on 127.0.0.1:(base + i)
+RADAR_PORT_BASE = 5600

@@ -41,7 +41,7 @@ def build_parser(argv: Sequence[str] | None = None) -> argparse.ArgumentParser:
     chosen = None if argv is None else _chosen_command(argv)
     for name, (module, help_text) in SUBCOMMANDS.items():
         p = sub.add_parser(name, help=help_text, description=help_text)
-        p.set_defaults(_module=module)
+        p.set_defaults(_module=module, _command=name)
         if argv is None:
             importlib.import_module(module).add_arguments(p)
         elif name == chosen:
@@ -77,10 +77,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         return int(mod.run(args) or 0)
     except UsageError as exc:
-        print(f"trackjam {args.command}: error: {exc}", file=sys.stderr)
+        # `args.command` may be a subcommand's own positional (gcs cmd's "hold"): label by the subcommand's name
+        action = getattr(args, "gcs_action", None)
+        print(f"trackjam {args._command}{' ' + action if action else ''}: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         return 130
+    except BrokenPipeError:  # `trackjam plan ... | head`: the reader left; nothing to say, no traceback
+        import os
+
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 141
 
 
 if __name__ == "__main__":
