@@ -113,6 +113,8 @@ def test_report_arrays_are_the_metrics_of_the_recording(short_run: tuple[Recordi
     assert s["first_detection_step"] == first
     assert s["steps_with_detection"] == int(det.any(axis=1).sum())
     assert np.asarray(ps["solve_ms"]).shape == (STEPS, AGENTS) and s["solve_ms"]["median"] > 0
+    # the in-process runner flies every plan exactly: no plan-following error (SITL's autopilots have one)
+    assert s["plan_follow_error_m"]["all"]["max"] < 1e-6 and len(ps["plan_follow_error_m"]) == rec.steps
 
 
 def test_failsafe_lands_only_after_k_jammed_steps(short_run: tuple[Recording, dict[str, Any]]) -> None:
