@@ -5,6 +5,12 @@ Bytes never enter here: the autopilot link turns MAVLink into `Telemetry` and
 order: ArduCopter takes off only in GUIDED, so it switches mode first; PX4
 needs setpoints streaming before OFFBOARD is accepted, so it streams first.
 Refusals and timeouts are events with reasons, retried up to `max_retries`.
+
+Once airborne, a change into a mode the companion never asks for (LAND or RTL from the operator's emergency
+path, a pilot's manual mode, a mission) means someone else has the vehicle: the machine goes to
+TAKEN_OVER and commands nothing more (the caller stops streaming) until it is replaced after an
+explicit `engage`. Leaving the tracking mode for the autopilot's own fallback (HOLD/LOITER after a
+setpoint timeout) is not a take-over: the machine re-engages.
 """
 from __future__ import annotations
 
@@ -21,6 +27,11 @@ class Phase(str, enum.Enum):
     SET_OFFBOARD = "set_offboard"  # PX4 only
     TRACKING = "tracking"
     FAILED = "failed"
+    TAKEN_OVER = "taken_over"  # terminal: someone else commanded the autopilot
+
+#: modes the companion never commands while engaged: seen once airborne, someone else has the vehicle
+FOREIGN_MODES = frozenset({"land", "rtl", "manual", "altctl", "posctl", "stabilize", "poshold", "mission", "auto",
+                           "acro", "althold"})
 
 
 @dataclass(frozen=True)
@@ -69,6 +80,7 @@ class EngageMachine:
     _pending: Command | None = None
     _sent_at: float | None = None
     _retries: int = 0
+    _last_mode: str | None = None  # the mode of the previous telemetry
     events: list[EngageEvent] = field(default_factory=list)
 
     def __post_init__(self) -> None:
@@ -125,12 +137,23 @@ class EngageMachine:
         assert cmd is not None
         return self._send(cmd, now)
 
+    @property
+    def taken_over(self) -> bool:
+        return self.phase is Phase.TAKEN_OVER
+
     def on_telemetry(self, t: Telemetry) -> list[Command]:
         """Advance on fresh telemetry; returns the commands to send now."""
         now = t.time
         if self._phase_since is None:
             self._phase_since = now
         ph = self.phase
+        before, self._last_mode = self._last_mode, t.mode
+        if (ph in (Phase.TAKING_OFF, Phase.PRE_STREAM, Phase.SET_OFFBOARD, Phase.TRACKING) and t.mode in FOREIGN_MODES
+                and before is not None and before not in FOREIGN_MODES):
+            # a change into a foreign mode (a sequence started in one, after `engage`, is no take-over)
+            self._enter(Phase.TAKEN_OVER, now, f"operator took over: mode {before} -> {t.mode}, not commanded "
+                                               "by the companion")
+            return []
         if ph is Phase.WAIT_HEALTH:
             if t.healthy:
                 self._enter(Phase.SET_GUIDED if self.flavour == "ardupilot" else Phase.ARMING, now, "vehicle healthy")

@@ -218,7 +218,7 @@ class MissionIn(Strict):
             v_max_m_s=self.agent_vehicle.v_max_m_s, geofence_min_enu_m=tuple(self.area.min),  # type: ignore[arg-type]
             geofence_max_enu_m=tuple(self.area.max), min_altitude_m=s.min_altitude_m,  # type: ignore[arg-type]
             keepouts=keepouts_from_obstacles([(o.min, o.max) for o in self.obstacles], s.obstacle_keepout_m),
-            lookahead_s=s.lookahead_s, fence_margin_m=s.fence_margin_m,
+            lookahead_s=s.lookahead_s, fence_margin_m=s.fence_margin_m, min_separation_m=self.planner.min_separation_m,
         )
 
     def safety_timeouts(self) -> SafetyTimeouts:

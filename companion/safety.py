@@ -5,13 +5,19 @@ command) and events. No sockets, no clocks: the service feeds it, tests drive it
 
 Rules, in priority order:
 1. autopilot heartbeat lost            -> STOPPED: stop streaming, raise (the autopilot's own failsafe acts)
-2. operator hold / return / land       -> that mode until the operator engages again
+2. operator hold / return / land       -> that mode until the operator engages again;
+   a mode change the companion did not command (an operator's LAND/RTL over MAVLink, a pilot's
+   manual mode; `take_over`) -> TAKEN_OVER: nothing streamed, nothing engaged until `engage`
 3. stale estimate, no plan in time, lost peer link, solver error
                                        -> HOLD (zero velocity); cleared automatically when the cause clears
 4. HOLD longer than `hold_timeout_s`   -> the configured fault action (return or land)
 Every setpoint that is streamed is clamped elementwise to the speed limit,
 slowed so that it cannot leave the geofence, go below the minimum altitude or
-enter an obstacle's keep-out box within the look-ahead time.
+enter an obstacle's keep-out box within the look-ahead time, and stripped of any component
+that closes on a peer (its latest plan, interpolated at `now`) when the straight projection over
+the look-ahead comes within `min_separation_m + peer_margin_m`; inside `min_separation_m` it
+opens the distance at `peer_open_m_s`. The fence, floor and keep-outs are applied after the peers
+and win over them.
 """
 from __future__ import annotations
 
@@ -32,6 +38,7 @@ class Mode(str, enum.Enum):
     RETURN = "return"
     LAND = "land"
     STOPPED = "stopped"  # autopilot link lost: nothing streamed
+    TAKEN_OVER = "taken_over"  # someone else commanded the autopilot: nothing streamed until `engage`
 
 
 class FaultAction(str, enum.Enum):
@@ -49,6 +56,10 @@ class SafetyLimits:
     keepouts: tuple[tuple[tuple[float, float, float], tuple[float, float, float]], ...] = ()  # (min, max) boxes, already inflated
     lookahead_s: float = 2.0
     fence_margin_m: float = 2.0
+    min_separation_m: float = 0.0  # d_min from every peer (0: peers not checked)
+    peer_margin_m: float = 0.5  # act when the projection comes within d_min + this
+    peer_open_m_s: float = 1.0  # inside d_min: the rate at which the distance is opened
+    peer_max_age_s: float = 5.0  # a peer track whose newest point is older than this is ignored
 
     def __post_init__(self) -> None:
         if not self.v_max_m_s > 0:
@@ -58,6 +69,44 @@ class SafetyLimits:
             raise ValueError("geofence must be larger than twice the fence margin on every axis")
         if not self.lookahead_s > 0:
             raise ValueError("lookahead_s must be positive")
+        for k in ("min_separation_m", "peer_margin_m", "peer_open_m_s", "peer_max_age_s"):
+            v = getattr(self, k)
+            if not (np.isfinite(v) and v >= 0):
+                raise ValueError(f"{k} must be finite and non-negative, got {v}")
+
+
+@dataclass(frozen=True)
+class PeerTrack:
+    """A peer's expected positions over time (mission clock, s; ENU, m): its latest plan as a polyline."""
+
+    agent_id: int
+    times_s: Array  # (K,), increasing
+    positions_enu_m: Array  # (K, 3)
+
+    def __post_init__(self) -> None:
+        t, p = np.asarray(self.times_s, float), np.asarray(self.positions_enu_m, float)
+        if t.ndim != 1 or t.size < 1 or p.shape != (t.size, 3) or not (np.all(np.isfinite(t)) and np.all(np.isfinite(p))):
+            raise ValueError(f"peer {self.agent_id}: times_s (K,) and positions_enu_m (K, 3) must be finite")
+        if np.any(np.diff(t) <= 0):
+            raise ValueError(f"peer {self.agent_id}: times_s must increase")
+
+    def at(self, now: float) -> tuple[Array, Array]:
+        """(position, velocity) at `now`: interpolated; held (velocity 0) before the first and after the last point."""
+        t, p = np.asarray(self.times_s, float), np.asarray(self.positions_enu_m, float)
+        if t.size == 1 or now <= t[0] or now >= t[-1]:
+            return (p[0] if now <= t[0] else p[-1]).copy(), np.zeros(3)
+        k = int(np.searchsorted(t, now, side="right")) - 1
+        v = (p[k + 1] - p[k]) / (t[k + 1] - t[k])
+        return p[k] + v * (now - t[k]), v
+
+
+def track_of_plan(agent_id: int, t_s: float, dt_s: float, positions_enu_m: Array, velocities_enu_m_s: Array) -> PeerTrack:
+    """A peer's plan of step time `t_s` as a track: position k at t + (k+1)Δt, and its start at t
+    extrapolated back from the first planned state (the plan does not carry the state it started from)."""
+    pos = np.asarray(positions_enu_m, float).reshape(-1, 3)
+    v0 = np.asarray(velocities_enu_m_s, float).reshape(-1, 3)[0]
+    times = t_s + dt_s * np.arange(0, pos.shape[0] + 1)
+    return PeerTrack(agent_id, times, np.vstack([pos[0] - v0 * dt_s, pos]))
 
 
 @dataclass(frozen=True)
@@ -83,12 +132,13 @@ class SafetyInputs:
     expects_peers: bool
     last_heartbeat_time: float | None
     solver_failed: bool = False
+    peers: tuple[PeerTrack, ...] = ()  # the latest known tracks of the peers (kept when newer than the held one)
 
 
 @dataclass(frozen=True)
 class SafetyEvent:
     time: float
-    kind: str  # "safety_transition"
+    kind: str  # "safety_transition" | "peer_separation" (old == new: the setpoint was limited, the mode stays)
     old: str
     new: str
     reason: str
@@ -101,6 +151,7 @@ class SafetyDecision:
     reason: str
     events: tuple[SafetyEvent, ...] = ()
     clamped: bool = False
+    limited_by: tuple[int, ...] = ()  # peers whose closing component was removed from the setpoint
 
 
 @dataclass
@@ -111,6 +162,9 @@ class SafetySupervisor:
     reason: str = "not engaged"
     _hold_since: float | None = None
     _operator_mode: Mode | None = Mode.IDLE  # latched operator command; None = engaged
+    _operator_reason: str = "not engaged"
+    _peers: dict[int, PeerTrack] = field(default_factory=dict)
+    _peer_acted: dict[int, float] = field(default_factory=dict)  # agent -> last time it limited a setpoint
 
     # -- operator ---------------------------------------------------------------
     def command(self, name: str, now: float) -> tuple[bool, str]:
@@ -121,9 +175,15 @@ class SafetySupervisor:
         if name == "engage" and self.mode is Mode.STOPPED:
             return False, "autopilot link lost"
         self._operator_mode = table[name]
+        self._operator_reason = "not engaged" if name == "disengage" else "operator command"
         if name == "engage":
             self._hold_since = None
         return True, "ok"
+
+    def take_over(self, reason: str) -> None:
+        """Someone else commanded the autopilot (a mode we did not ask for): stop until `engage`."""
+        self._operator_mode, self._operator_reason = Mode.TAKEN_OVER, f"operator took over ({reason})"[:200]
+        self._hold_since = None
 
     @property
     def engaged(self) -> bool:
@@ -131,22 +191,37 @@ class SafetySupervisor:
 
     # -- every tick -----------------------------------------------------------------
     def update(self, x: SafetyInputs) -> SafetyDecision:
+        for tr in x.peers:
+            held = self._peers.get(tr.agent_id)
+            if held is None or tr.times_s[0] >= held.times_s[0]:
+                self._peers[tr.agent_id] = tr
         new_mode, reason = self._select_mode(x)
         events = self._transition(new_mode, reason, x.now)
-        if new_mode in (Mode.TRACKING,) and x.plan_velocity_enu_m_s is not None:
-            sp, clamped = self.constrain(x.position_enu_m, np.asarray(x.plan_velocity_enu_m_s, float))
-            return SafetyDecision(new_mode, sp, reason, events, clamped)
-        if new_mode is Mode.HOLD:
-            sp, clamped = self.constrain(x.position_enu_m, np.zeros(3))
-            return SafetyDecision(new_mode, sp, reason, events, clamped)
-        return SafetyDecision(new_mode, None, reason, events)
+        if new_mode not in (Mode.TRACKING, Mode.HOLD) or (new_mode is Mode.TRACKING and x.plan_velocity_enu_m_s is None):
+            return SafetyDecision(new_mode, None, reason, events)
+        want = np.asarray(x.plan_velocity_enu_m_s, float) if new_mode is Mode.TRACKING else np.zeros(3)
+        sp, clamped, limited = self.constrain_peers(x.position_enu_m, want, x.now)
+        events += self._peer_events(limited, x.now, x.position_enu_m)
+        return SafetyDecision(new_mode, sp, reason, events, clamped, tuple(limited))
+
+    def _peer_events(self, limited: dict[int, float], now: float, position: Array) -> tuple[SafetyEvent, ...]:
+        """One event when a peer starts limiting the setpoints (again after a second without)."""
+        out = []
+        for i, dist in sorted(limited.items()):
+            last = self._peer_acted.get(i)
+            if last is None or now - last > 1.0:
+                out.append(SafetyEvent(now, "peer_separation", self.mode.value, self.mode.value,
+                                       f"setpoint limited: agent {i} at {dist:.1f} m would close below "
+                                       f"d_min {self.limits.min_separation_m:g} m within {self.limits.lookahead_s:g} s"))
+            self._peer_acted[i] = now
+        return tuple(out)
 
     def _select_mode(self, x: SafetyInputs) -> tuple[Mode, str]:
         t = self.timeouts
         if x.last_heartbeat_time is None or x.now - x.last_heartbeat_time > t.heartbeat_timeout_s:
             return Mode.STOPPED, "autopilot heartbeat lost"
         if self._operator_mode is not None:
-            return self._operator_mode, "operator command" if self._operator_mode is not Mode.IDLE else "not engaged"
+            return self._operator_mode, self._operator_reason
         fault = self._fault(x)
         if fault is None:
             return Mode.TRACKING, "tracking"
@@ -187,12 +262,24 @@ class SafetySupervisor:
         return (ev,)
 
     # -- geometry ---------------------------------------------------------------------
-    def constrain(self, position: Array, velocity: Array) -> tuple[Array, bool]:
-        """Clamp a velocity setpoint to the limits, the geofence, the floor and the keep-outs."""
+    def constrain(self, position: Array, velocity: Array, now: float | None = None) -> tuple[Array, bool]:
+        """Clamp a velocity setpoint to the limits, the peers (at `now`; None: not checked), the geofence,
+        the floor and the keep-outs; (setpoint, changed)."""
+        v, clamped, _ = self.constrain_peers(position, velocity, now)
+        return v, clamped
+
+    def constrain_peers(self, position: Array, velocity: Array, now: float | None) -> tuple[Array, bool, dict[int, float]]:
+        """`constrain`, also returning {peer: distance} of the peers that limited the setpoint."""
         lim = self.limits
         p = np.asarray(position, float)
         raw = np.asarray(velocity, float)
         v = np.clip(np.nan_to_num(raw, nan=0.0, posinf=0.0, neginf=0.0), -lim.v_max_m_s, lim.v_max_m_s)
+        limited: dict[int, float] = {}
+        if now is not None and lim.min_separation_m > 0:
+            peers = [(i, *tr.at(now)) for i, tr in sorted(self._peers.items())
+                     if now - float(tr.times_s[-1]) <= lim.peer_max_age_s]
+            v, limited = separate(p, v, peers, lim.min_separation_m, lim.peer_margin_m, lim.lookahead_s,
+                                  lim.peer_open_m_s, lim.v_max_m_s)
         lo = np.array(lim.geofence_min_enu_m, float) + lim.fence_margin_m
         hi = np.array(lim.geofence_max_enu_m, float) - lim.fence_margin_m
         lo[2] = max(lo[2], lim.min_altitude_m)
@@ -203,7 +290,36 @@ class SafetySupervisor:
         v = np.clip(v, -lim.v_max_m_s, lim.v_max_m_s)
         for bmin, bmax in lim.keepouts:
             v = _avoid_box(p, v, np.array(bmin, float), np.array(bmax, float), T, lim.v_max_m_s)
-        return v, not np.array_equal(v, raw)
+        return v, not np.array_equal(v, raw), limited
+
+
+def separate(p: Array, v: Array, peers: Sequence[tuple[int, Array, Array]], d_min: float, margin: float, T: float,
+             open_m_s: float, v_max: float) -> tuple[Array, dict[int, float]]:
+    """Remove from v the component that closes on a peer (position q, velocity w) when the straight relative
+    motion over [0, T] comes within d_min + margin; inside d_min, open the distance at `open_m_s`.
+
+    n = (p − q)/‖p − q‖; the relative rate along n, (v − w)·n, is raised to 0 (to `open_m_s` inside d_min).
+    Two passes over the peers, so a correction for one does not silently close on another already handled.
+    Returns (v, {peer: distance} of the peers that changed it)."""
+    v = np.asarray(v, float).copy()
+    limited: dict[int, float] = {}
+    for _ in range(2):
+        for i, q, w in peers:
+            r = p - q
+            dist = float(np.linalg.norm(r))
+            rel = v - w
+            rr = float(rel @ rel)
+            tau = 0.0 if rr < 1e-12 else min(T, max(0.0, -float(r @ rel) / rr))
+            if float(np.linalg.norm(r + rel * tau)) >= d_min + margin and dist >= d_min:
+                continue
+            n = r / dist if dist > 1e-6 else np.array([0.0, 0.0, 1.0])
+            need = open_m_s if dist < d_min else 0.0
+            rate = float(rel @ n)
+            if rate >= need - 1e-9:
+                continue
+            v = np.clip(v + (need - rate) * n, -v_max, v_max)
+            limited[i] = dist
+    return v, limited
 
 
 def _avoid_box(p: Array, v: Array, bmin: Array, bmax: Array, T: float, v_max: float) -> Array:

@@ -52,13 +52,19 @@ class Flight:
                 self._spawn(self._send_engage(c))
             while self.engage.events:
                 e = self.engage.events.pop(0)
-                self.event("safety" if e.phase == "failed" else "info", f"engage {e.phase}: {e.message}",
-                           severity="error" if e.phase == "failed" else "info")
+                alarm = e.phase in ("failed", "taken_over")
+                self.event("safety" if alarm else "info", f"engage {e.phase}: {e.message}",
+                           severity="error" if e.phase == "failed" else "warning" if alarm else "info")
+            if self.engage.taken_over:  # someone else has the vehicle: stop streaming and engaging until `engage`
+                safety.take_over(f"autopilot mode {st.mode}")
         pos = st.position_enu_m if st.position_enu_m is not None else np.zeros(3)
         d = self.machine.supervise(now, pos, st.heartbeat_time)
         for ev in d.events:
+            if ev.kind == "peer_separation":
+                self.event("safety", ev.reason, severity="warning")
+                continue
             self.event("safety", f"{ev.old} -> {ev.new}: {ev.reason}",
-                       severity="warning" if ev.new in ("hold", "stopped", "return", "land") else "info")
+                       severity="warning" if ev.new in ("hold", "stopped", "return", "land", "taken_over") else "info")
             self._spawn(self._on_mode_change(d.mode))
         sp = None
         if self.engage is not None and self.engage.wants_stream and d.mode in (Mode.TRACKING, Mode.HOLD):
@@ -87,8 +93,8 @@ class Flight:
                 "setpoint_gaps_ms": [round(1e3 * g, 2) for g in gaps.tolist()], "setpoints": int(gaps.size)}
 
     def operator_engaged(self) -> None:
-        """An accepted `engage` command restarts a failed engage sequence."""
-        if self.engage is not None and self.engage.phase is Phase.FAILED:
+        """An accepted `engage` command restarts a failed or taken-over engage sequence."""
+        if self.engage is not None and self.engage.phase in (Phase.FAILED, Phase.TAKEN_OVER):
             self.engage = None
 
     def mode_label(self) -> str:

@@ -183,7 +183,8 @@ class ScenarioIn(MissionIn):
                           t.vehicle.v_max_m_s, t.vehicle.u_max_n, t.smoothing, self.planner.horizon,
                           self.target_model(), self.obstacle_cuboids(),
                           0.0 if t.failsafe_jammed_steps is None else t.failsafe_jammed_steps * self.dt_s,
-                          b.target_solver, b.target_planner, b.target_mip_gap)
+                          b.target_solver, b.target_planner, b.target_mip_gap,
+                          np.asarray(self.area.min, float), np.asarray(self.area.max, float))
 
 
 def parse_scenario(data: object, source: str | Path = "scenario") -> ScenarioIn:

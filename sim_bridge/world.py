@@ -4,7 +4,9 @@ The target flies P1 to its goal with the agents' own model (eq. target_dynamics)
 x_{t+1} = Φ x_t + Γ u_t + w_t, w_t ~ N(0, Q), u_t the first control of P1 solved at
 the true state. When P1 returns no usable plan the target coasts (u = 0) and the
 world says so. With ``failsafe_jammed_s`` = K > 0 the target lands after K
-consecutive jammed seconds (some agent within R of it) and stays landed.
+consecutive jammed seconds (some agent within R of it) and stays landed. P1 keeps the
+target's plan inside the area box (`area_lo`/`area_hi`, z: ground and ceiling), as the agents'
+P3 keeps theirs.
 
 Radar per agent (eq. measurement_model, sensing_model): y = h(x, s) + v, v ~ N(0, Σ)
 when ‖x − s‖ ≤ R, else an explicit not-detected. Jamming and interference are
@@ -45,6 +47,8 @@ class TargetSpec:
     solver: str = D.BACKEND  # "bnb": exact structured P1 (companion.core.planning.p1_structured); or "scip"
     planner: str = "p1"  # or "none": u = 0
     mip_gap: float = D.TARGET_MIP_GAP  # exact
+    area_lo: Array | None = None  # the area box of every planned position (ENU m); None: unbounded
+    area_hi: Array | None = None
 
 
 @dataclass(frozen=True)
@@ -113,7 +117,8 @@ def plan_control(spec: TargetSpec, state: Array) -> tuple[Array, str]:
     if s.planner == "none":
         return np.zeros(3), ""
     result = solve_p1(P1Problem(s.model, s.horizon, s.v_max, s.u_max, s.smoothing, np.asarray(state, float),
-                                np.asarray(s.goal, float), s.obstacles), backend=s.solver, mip_gap=s.mip_gap)
+                                np.asarray(s.goal, float), s.obstacles, area_lo=s.area_lo, area_hi=s.area_hi),
+                       backend=s.solver, mip_gap=s.mip_gap)
     if not result.usable or result.controls is None:
         return np.zeros(3), f"{result.status}: {result.message}"
     return np.asarray(result.controls[0], dtype=float), ""

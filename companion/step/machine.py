@@ -33,7 +33,7 @@ from companion import pipeline, plausibility, schema
 from companion.core.estimation.particle_filter import GaussianResetFilter
 from companion.core.planning.p3 import Weights
 from companion.mission import AgentConfigIn, MissionIn
-from companion.safety import SafetyDecision, SafetyInputs, SafetySupervisor
+from companion.safety import SafetyDecision, SafetyInputs, SafetySupervisor, track_of_plan
 from companion.slots import Slot, constant_velocity_plan, predicted_plan, schedule
 from companion.step.admission import PeerStore
 from companion.step.events import (Action, Adopt, Dropped, Joined, Left, Publish, Received, Solve, Solved, StepDone,
@@ -183,7 +183,9 @@ class StepMachine:
             now=now, position_enu_m=position_enu_m, plan_velocity_enu_m_s=plan_v, plan_time=self.my_plan_time,
             estimate_time=self.fused_time, last_peer_message_time=self.last_peer_time,
             expects_peers=bool(self.live) or self.last_peer_time is not None, last_heartbeat_time=heartbeat_time,
-            solver_failed=self.solver_failed))
+            solver_failed=self.solver_failed,
+            peers=tuple(track_of_plan(i, p.time_pertaining, self.dt, p.positions_enu, p.velocities_enu)  # type: ignore[arg-type]
+                        for i, p in sorted(self.store.last_plan.items()))))
 
     @property
     def busy(self) -> bool:
@@ -458,6 +460,9 @@ class StepMachine:
             positions, velocities, status = result.positions, result.velocities, result.status
             self.my_controls = result.controls
             self.solver_failed = False
+            if status == "recovery":  # hard constraints left no plan: fly the safest one (docs/planner.md)
+                cur.record["recovery"] = result.message[:200]
+                self._event(out, now, "safety", f"P3 recovery plan: {result.message[:200]}", "warning", cur.step)
         else:
             self.my_controls = None
             if self.my_plan is not None and len(self.my_plan.positions_enu) == T:

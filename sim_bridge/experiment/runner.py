@@ -64,7 +64,8 @@ def _target_control(sc: ScenarioIn, state: Array, goal: Array) -> tuple[Array, b
     """u_0 of the simulated target's own P1 from its true `state` toward `goal`; zeros and False if P1 fails.
 
     The speed in the state is clipped to the target's v_max first (a noisy state can carry a
-    speed no plan could bring back within the bound).
+    speed no plan could bring back within the bound). The plan keeps inside the area box (z: the
+    ground and the ceiling), as the agents' P3 does (`MissionIn.planner_settings`).
     """
     tv = sc.target.vehicle
     s = np.array(state, dtype=float)
@@ -72,6 +73,7 @@ def _target_control(sc: ScenarioIn, state: Array, goal: Array) -> tuple[Array, b
     problem = P1Problem(
         model=sc.target_model(), horizon=sc.planner.horizon, v_max=tv.v_max_m_s, u_max=tv.u_max_n,
         smoothing=sc.target.smoothing, state=s, goal=np.asarray(goal, dtype=float), obstacles=sc.obstacle_cuboids(),
+        area_lo=np.asarray(sc.area.min, dtype=float), area_hi=np.asarray(sc.area.max, dtype=float),
     )
     res = solve_p1(problem, backend=sc.planner.backend, time_limit=sc.planner.time_limit_s,
                    mip_gap=sc.planner.mip_gap)

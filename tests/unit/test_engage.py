@@ -76,3 +76,51 @@ def test_health_timeout_and_bad_flavour():
     assert m.phase is Phase.FAILED
     with pytest.raises(ValueError):
         EngageMachine("betaflight", takeoff_altitude_m=30.0)
+
+
+def tracking_px4():
+    m = EngageMachine("px4", takeoff_altitude_m=30.0, pre_stream_s=0.0)
+    m.on_telemetry(tel(0, armed=True, mode="hold", alt=30, landed=False))
+    m.on_telemetry(tel(0.1, armed=True, mode="hold", alt=30, landed=False))
+    m.on_telemetry(tel(0.2, armed=True, mode="offboard", alt=30, landed=False))
+    assert m.phase is Phase.TRACKING
+    return m
+
+
+@pytest.mark.parametrize("mode", ["land", "rtl", "posctl"])
+def test_operator_mode_change_is_a_take_over_not_a_re_engage(mode):
+    m = tracking_px4()
+    m.events.clear()
+    assert m.on_telemetry(tel(1.0, armed=True, mode=mode, alt=29, landed=False)) == []
+    assert m.taken_over and not m.wants_stream
+    assert "operator took over" in m.events[-1].message and mode in m.events[-1].message
+    for k in range(50):  # landing, then disarmed on the ground: never arms, never switches mode again
+        t = 1.1 + k
+        assert m.on_telemetry(tel(t, armed=k < 30, mode=mode, alt=max(0.0, 29 - k), landed=k >= 30)) == []
+    assert m.phase is Phase.TAKEN_OVER
+
+
+def test_autopilot_fallback_to_hold_still_re_engages():
+    m = tracking_px4()
+    m.on_telemetry(tel(1.0, armed=True, mode="hold", alt=30, landed=False))  # offboard timeout: the autopilot's own
+    assert not m.taken_over and m.phase is Phase.PRE_STREAM
+
+
+def test_a_sequence_started_in_land_after_engage_is_no_take_over():
+    m = EngageMachine("px4", takeoff_altitude_m=30.0, pre_stream_s=0.0)  # the operator engaged again mid-landing
+    m.on_telemetry(tel(0, armed=True, mode="land", alt=30, landed=False))
+    assert m.on_telemetry(tel(0.1, armed=True, mode="land", alt=30, landed=False)) == [Command("set_mode", "offboard")]
+    m.on_telemetry(tel(0.5, armed=True, mode="offboard", alt=30, landed=False))
+    assert m.phase is Phase.TRACKING
+    m.on_telemetry(tel(1.0, armed=True, mode="land", alt=30, landed=False))
+    assert m.taken_over
+
+
+def test_ardupilot_take_over_during_take_off():
+    m = EngageMachine("ardupilot", takeoff_altitude_m=20.0)
+    m.on_telemetry(tel(0))
+    m.on_telemetry(tel(0.2, mode="guided"))
+    m.on_telemetry(tel(0.4, armed=True, mode="guided"))
+    assert m.phase is Phase.TAKING_OFF
+    m.on_telemetry(tel(2.0, armed=True, mode="rtl", alt=5, landed=False))
+    assert m.taken_over
