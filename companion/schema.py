@@ -132,7 +132,7 @@ class Plan(_Message):
     step: Step
     positions_enu: Annotated[tuple[Vec3, ...], Field(min_length=1, max_length=100)]
     velocities_enu: Annotated[tuple[Vec3, ...], Field(min_length=1, max_length=100)]
-    solve_status: Literal["optimal", "time_limit", "infeasible", "error", "shifted", "hold"]
+    solve_status: Literal["optimal", "time_limit", "infeasible", "error", "shifted", "hold", "recovery"]
     solve_time_s: NonNeg
     predicted: bool = False  # True when this is the previous plan shifted, not a fresh solve
 

@@ -1,7 +1,8 @@
 """`trackjam bench safety RUN_DIR...`: what a run's flown positions did against the hard constraints.
 
-Reads each run's `recording.json` and `report.json` (written by `trackjam experiment`; a recorded
-real flight has the same files) and prints, per run and in total: the minimum distance between any
+Reads each run's `recording.json` (written by `trackjam experiment`) or `recording.mcap` (written by
+`trackjam sitl` or a recorded flight: the flown positions at the steps, from the recorded truth) and its
+`report.json`, and prints, per run and in total: the minimum distance between any
 two agents, positions below the floor / ground or outside the area, straight segments between steps
 that cross an obstacle (as given, and inflated by the vehicle radius + tracking margin), for the
 agents and for the target, next to the run's detection, interference and tracking figures.
@@ -19,7 +20,8 @@ from companion.core.planning.verify import segment_hits_box
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("runs", nargs="+", help="run directories (each with recording.json and report.json)")
+    p.add_argument("runs", nargs="+", help="run directories (each with recording.json or recording.mcap, "
+                                           "and report.json)")
     p.add_argument("--floor-m", type=float, default=None, help="altitude floor (default: the area's lowest z)")
     p.add_argument("--d-min-m", type=float, default=5.0, help="minimum separation to count against")
     p.add_argument("--inflation-m", type=float, default=1.5, help="obstacle inflation (vehicle radius + margin)")
@@ -31,8 +33,19 @@ def _segments_crossing(path: np.ndarray, boxes: list[tuple[np.ndarray, np.ndarra
                for k in range(len(path) - 1) for lo, hi in boxes)
 
 
+def _recording(run: Path) -> dict[str, Any]:
+    """The run's recording as the experiments' JSON: `recording.json`, else converted from `recording.mcap`."""
+    if (run / "recording.json").exists():
+        return json.loads((run / "recording.json").read_text(encoding="utf-8"))  # type: ignore[no-any-return]
+    if (run / "recording.mcap").exists():
+        from sim_bridge.sitl.from_recording import recording_from_mcap  # the sim extra: only for SITL runs
+
+        return recording_from_mcap(run / "recording.mcap").to_json()
+    raise SystemExit(f"{run}: neither recording.json nor recording.mcap")
+
+
 def run_metrics(run: Path, floor: float | None, d_min: float, inflation: float) -> dict[str, Any]:
-    rec = json.loads((run / "recording.json").read_text(encoding="utf-8"))
+    rec = _recording(run)
     summary = json.loads((run / "report.json").read_text(encoding="utf-8"))["summary"]
     agents = np.asarray(rec["agent_states"], float)[:, :, 0:3]  # (steps, N, 3)
     target = np.asarray(rec["target_true"], float)[:, 0:3]

@@ -321,3 +321,19 @@ def test_team_goes_on_without_a_vanished_member_at_no_cost_in_time() -> None:
     assert all(o.done.record["fused"] == [1, 3] and o.done.record["peers"] == [i for i in (1, 3) if i != a]  # type: ignore[union-attr,index]
                for a, o in out.items())
     assert team.clock.now() == 0.0
+
+
+def test_recovery_plan_is_flown_and_raises_an_event() -> None:
+    """A peer's plan already within d_min of where this agent can get: no feasible plan, the recovery one is flown."""
+    sm = machine(1, peers=(2,))
+    sm.handle(Received(peer_plan(2, 0, x0=109.0), 0.5))  # agent 2 about to sit on agent 1's position (110, 70, 30)
+    sm.handle(radar(1, 1))
+    acts = sm.handle(Tick(1, 1.0, 1.0, state(1)))
+    acts += sm.handle(Received(peer_estimate(2, 1), 1.0))
+    acts = answer(sm, acts, 1.0)
+    (adopt,) = of(acts, Adopt)
+    assert adopt.plan.solve_status == "recovery"
+    (done,) = of(acts, StepDone)
+    assert done.record is not None and done.record["status"] == "recovery" and "recovery" in done.record
+    assert any(e.category == "safety" and "recovery plan" in e.text for e in published(acts, "event"))
+    assert not sm.solver_failed
