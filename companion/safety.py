@@ -57,7 +57,7 @@ class SafetyLimits:
     lookahead_s: float = 2.0
     fence_margin_m: float = 2.0
     min_separation_m: float = 0.0  # d_min from every peer (0: peers not checked)
-    peer_margin_m: float = 0.5  # act when the projection comes within d_min + this
+    peer_margin_m: float = 1.5  # act when the projection comes within d_min + this (vehicle radius + tracking margin)
     peer_open_m_s: float = 1.0  # inside d_min: the rate at which the distance is opened
     peer_max_age_s: float = 5.0  # a peer track whose newest point is older than this is ignored
 
