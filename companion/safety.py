@@ -14,7 +14,7 @@ Rules, in priority order:
 Every setpoint that is streamed is clamped elementwise to the speed limit,
 slowed so that it cannot leave the geofence, go below the minimum altitude or
 enter an obstacle's keep-out box within the look-ahead time, and stripped of any component
-that closes on a peer (its latest plan, interpolated at `now`) when the straight projection over
+that closes on a peer (its reported position when fresh, else its latest plan, at `now`) when the straight projection over
 the look-ahead comes within `min_separation_m + peer_margin_m`; inside `min_separation_m` it
 opens the distance at `peer_open_m_s`. The fence, floor and keep-outs are applied after the peers
 and win over them.
@@ -60,6 +60,7 @@ class SafetyLimits:
     peer_margin_m: float = 1.5  # act when the projection comes within d_min + this (vehicle radius + tracking margin)
     peer_open_m_s: float = 1.0  # inside d_min: the rate at which the distance is opened
     peer_max_age_s: float = 5.0  # a peer track whose newest point is older than this is ignored
+    peer_state_max_age_s: float = 1.0  # a peer's reported position younger than this replaces its plan
 
     def __post_init__(self) -> None:
         if not self.v_max_m_s > 0:
@@ -69,7 +70,7 @@ class SafetyLimits:
             raise ValueError("geofence must be larger than twice the fence margin on every axis")
         if not self.lookahead_s > 0:
             raise ValueError("lookahead_s must be positive")
-        for k in ("min_separation_m", "peer_margin_m", "peer_open_m_s", "peer_max_age_s"):
+        for k in ("min_separation_m", "peer_margin_m", "peer_open_m_s", "peer_max_age_s", "peer_state_max_age_s"):
             v = getattr(self, k)
             if not (np.isfinite(v) and v >= 0):
                 raise ValueError(f"{k} must be finite and non-negative, got {v}")
@@ -98,6 +99,13 @@ class PeerTrack:
         k = int(np.searchsorted(t, now, side="right")) - 1
         v = (p[k + 1] - p[k]) / (t[k + 1] - t[k])
         return p[k] + v * (now - t[k]), v
+
+
+def track_of_state(agent_id: int, t_s: float, position_enu_m: Array, velocity_enu_m_s: Array, horizon_s: float) -> PeerTrack:
+    """A peer's reported state (its status: where its autopilot says it is) as a track: straight on at
+    its velocity for `horizon_s`."""
+    p, v = np.asarray(position_enu_m, float), np.asarray(velocity_enu_m_s, float)
+    return PeerTrack(agent_id, np.array([t_s, t_s + horizon_s]), np.vstack([p, p + v * horizon_s]))
 
 
 def track_of_plan(agent_id: int, t_s: float, dt_s: float, positions_enu_m: Array, velocities_enu_m_s: Array) -> PeerTrack:
@@ -132,7 +140,8 @@ class SafetyInputs:
     expects_peers: bool
     last_heartbeat_time: float | None
     solver_failed: bool = False
-    peers: tuple[PeerTrack, ...] = ()  # the latest known tracks of the peers (kept when newer than the held one)
+    peers: tuple[PeerTrack, ...] = ()  # the peers' plans as tracks (kept when newer than the held one)
+    peer_states: tuple[PeerTrack, ...] = ()  # the peers' reported positions (`track_of_state`), preferred when fresh
 
 
 @dataclass(frozen=True)
@@ -164,6 +173,7 @@ class SafetySupervisor:
     _operator_mode: Mode | None = Mode.IDLE  # latched operator command; None = engaged
     _operator_reason: str = "not engaged"
     _peers: dict[int, PeerTrack] = field(default_factory=dict)
+    _peer_states: dict[int, PeerTrack] = field(default_factory=dict)
     _peer_acted: dict[int, float] = field(default_factory=dict)  # agent -> last time it limited a setpoint
 
     # -- operator ---------------------------------------------------------------
@@ -191,10 +201,11 @@ class SafetySupervisor:
 
     # -- every tick -----------------------------------------------------------------
     def update(self, x: SafetyInputs) -> SafetyDecision:
-        for tr in x.peers:
-            held = self._peers.get(tr.agent_id)
-            if held is None or tr.times_s[0] >= held.times_s[0]:
-                self._peers[tr.agent_id] = tr
+        for store, tracks in ((self._peers, x.peers), (self._peer_states, x.peer_states)):
+            for tr in tracks:
+                held = store.get(tr.agent_id)
+                if held is None or tr.times_s[0] >= held.times_s[0]:
+                    store[tr.agent_id] = tr
         new_mode, reason = self._select_mode(x)
         events = self._transition(new_mode, reason, x.now)
         if new_mode not in (Mode.TRACKING, Mode.HOLD) or (new_mode is Mode.TRACKING and x.plan_velocity_enu_m_s is None):
@@ -261,6 +272,13 @@ class SafetySupervisor:
             self._hold_since = None
         return (ev,)
 
+    def _peer_tracks(self, now: float) -> dict[int, PeerTrack]:
+        """Per peer: its reported state when fresh, else its plan when not too old."""
+        lim = self.limits
+        out = {i: tr for i, tr in self._peers.items() if now - float(tr.times_s[-1]) <= lim.peer_max_age_s}
+        out.update({i: tr for i, tr in self._peer_states.items() if now - float(tr.times_s[0]) <= lim.peer_state_max_age_s})
+        return out
+
     # -- geometry ---------------------------------------------------------------------
     def constrain(self, position: Array, velocity: Array, now: float | None = None) -> tuple[Array, bool]:
         """Clamp a velocity setpoint to the limits, the peers (at `now`; None: not checked), the geofence,
@@ -276,8 +294,7 @@ class SafetySupervisor:
         v = np.clip(np.nan_to_num(raw, nan=0.0, posinf=0.0, neginf=0.0), -lim.v_max_m_s, lim.v_max_m_s)
         limited: dict[int, float] = {}
         if now is not None and lim.min_separation_m > 0:
-            peers = [(i, *tr.at(now)) for i, tr in sorted(self._peers.items())
-                     if now - float(tr.times_s[-1]) <= lim.peer_max_age_s]
+            peers = [(i, *tr.at(now)) for i, tr in sorted(self._peer_tracks(now).items())]
             v, limited = separate(p, v, peers, lim.min_separation_m, lim.peer_margin_m, lim.lookahead_s,
                                   lim.peer_open_m_s, lim.v_max_m_s)
         lo = np.array(lim.geofence_min_enu_m, float) + lim.fence_margin_m

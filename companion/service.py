@@ -98,7 +98,7 @@ class Companion:
             self._pubs[name] = s.declare_publisher(k)
         self._handles.append(s.liveliness().declare_token(K.alive(self.m, self.id)))
         # peers' data only from other sessions: a sample under our own id is then a spoof, and counted
-        for topic in ("estimate", "plan"):
+        for topic in ("estimate", "plan", "status"):  # status: the peers' positions for the safety supervisor
             self._handles.append(s.declare_subscriber(K.agent_all(self.m, topic), to_loop(loop, self._on_sample),
                                                       allowed_origin=zenoh.Locality.REMOTE))
         self._handles.append(s.declare_subscriber(K.sim_clock(self.m), to_loop(loop, self._on_sample)))
@@ -153,6 +153,8 @@ class Companion:
             self._tick(msg.step, msg.sim_time_s)
         elif isinstance(msg, STEP_MESSAGES):
             self._feed(Received(msg, self.wait_clock.now(), key))
+        elif isinstance(msg, schema.Status) and (why := self.machine.observe_status(msg)) is not None:
+            self._drop(why, key)
 
     def _on_alive(self, key: str, data: bytes, is_put: bool) -> None:
         try:

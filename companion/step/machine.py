@@ -33,7 +33,7 @@ from companion import pipeline, plausibility, schema
 from companion.core.estimation.particle_filter import GaussianResetFilter
 from companion.core.planning.p3 import Weights
 from companion.mission import AgentConfigIn, MissionIn
-from companion.safety import SafetyDecision, SafetyInputs, SafetySupervisor, track_of_plan
+from companion.safety import SafetyDecision, SafetyInputs, SafetySupervisor, track_of_plan, track_of_state
 from companion.slots import Slot, constant_velocity_plan, predicted_plan, schedule
 from companion.step.admission import PeerStore
 from companion.step.events import (Action, Adopt, Dropped, Joined, Left, Publish, Received, Solve, Solved, StepDone,
@@ -122,6 +122,7 @@ class StepMachine:
         self.my_plan_time: float | None = None
         self.my_controls: Array | None = None  # the last solved plan's controls (warm start of the next solve)
         self.solver_failed = False
+        self.peer_states: dict[int, schema.Status] = {}  # the newest status with a position of each peer
         self.last_tick: int | None = None  # newest step ticked
         self.last_step: int | None = None  # newest step finished
         self._radar_latest: tuple[schema.SimRadar, float] | None = None  # radar_per_step False: report, arrival
@@ -185,7 +186,25 @@ class StepMachine:
             expects_peers=bool(self.live) or self.last_peer_time is not None, last_heartbeat_time=heartbeat_time,
             solver_failed=self.solver_failed,
             peers=tuple(track_of_plan(i, p.time_pertaining, self.dt, p.positions_enu, p.velocities_enu)  # type: ignore[arg-type]
-                        for i, p in sorted(self.store.last_plan.items()))))
+                        for i, p in sorted(self.store.last_plan.items())),
+            peer_states=tuple(track_of_state(i, st.time_pertaining, st.position_enu, st.velocity_enu,  # type: ignore[arg-type]
+                                             self.safety.limits.lookahead_s)
+                              for i, st in sorted(self.peer_states.items()))))
+
+    def observe_status(self, st: schema.Status) -> str | None:
+        """A peer's status: its reported position for the safety supervisor; why not, or None when kept."""
+        sid = st.sender_agent_id
+        if sid is None or sid == self.id:
+            return f"status under {'no' if sid is None else 'our own'} agent id from {st.sender}"
+        if st.position_enu is None or st.velocity_enu is None:
+            return None  # no position yet: nothing to keep
+        if not (self.bounds._inside(np.asarray(st.position_enu, float)[None, :], plausibility.AREA_SLACK_M)
+                and self.bounds._speed_ok(np.asarray(st.velocity_enu, float))):
+            return f"implausible status of agent {sid}: position far outside the area or speed above the limit"
+        held = self.peer_states.get(sid)
+        if held is None or st.time_pertaining >= held.time_pertaining:
+            self.peer_states[sid] = st
+        return None
 
     @property
     def busy(self) -> bool:

@@ -235,3 +235,15 @@ def test_take_over_stops_streaming_until_engage():
     assert "operator took over" in s.reason
     s.command("engage", 31.0)
     assert s.update(inputs(31.0)).mode is Mode.TRACKING
+
+
+def test_a_fresh_reported_position_replaces_the_plan_a_stale_one_does_not():
+    from companion.safety import track_of_state
+
+    s = peered()
+    plan_far = peer_still(2, (150, 150, 50), t0=0.0, t1=10.0)  # the plan says far away ...
+    state_near = track_of_state(2, 0.0, np.array([60.0, 50, 30]), np.zeros(3), 2.0)  # ... the autopilot says 10 m
+    d = s.update(replace(inputs(0.5, pos=(50, 50, 30), v=(10, 0, 0)), peers=(plan_far,), peer_states=(state_near,)))
+    assert d.limited_by == (2,) and d.setpoint_enu_m_s[0] <= 1e-9
+    d = s.update(inputs(1.6, pos=(50, 50, 30), v=(10, 0, 0)))  # the report is 1.6 s old: back to the plan
+    assert d.limited_by == () and np.allclose(d.setpoint_enu_m_s, [10, 0, 0])

@@ -337,3 +337,20 @@ def test_recovery_plan_is_flown_and_raises_an_event() -> None:
     assert done.record is not None and done.record["status"] == "recovery" and "recovery" in done.record
     assert any(e.category == "safety" and "recovery plan" in e.text for e in published(acts, "event"))
     assert not sm.solver_failed
+
+
+def test_peer_status_positions_reach_the_supervisor_and_bad_ones_are_refused() -> None:
+    sm = machine(1, m=mission(planner={"horizon": 3, "backend": "bnb", "min_separation_m": 5.0}), peers=(2,))
+    sm.command(schema.Command(sender="gcs", time_pertaining=0, time_sent=0, request_id="e", command="engage"), 0.0)
+
+    def status(sender: str, pos: tuple[float, float, float], t: float = 0.0) -> schema.Status:
+        return schema.Status(sender=sender, time_pertaining=t, time_sent=t, mode="tracking", armed=True,
+                             autopilot_link_ok=True, position_enu=pos, velocity_enu=(0.0, 0.0, 0.0))
+
+    assert sm.observe_status(status("1", (50.0, 50.0, 30.0))) is not None  # our own id
+    assert sm.observe_status(status("2", (5000.0, 50.0, 30.0))) is not None  # far outside the area
+    assert sm.observe_status(status("2", (60.0, 50.0, 30.0))) is None
+    sm.my_plan = peer_plan(1, 0)  # a plan flying +x at 1 m/s
+    sm.my_plan_time = sm.fused_time = sm.last_peer_time = 0.0
+    d = sm.supervise(0.2, np.array([57.0, 50.0, 30.0]), heartbeat_time=0.2)
+    assert d.limited_by == (2,) and d.setpoint_enu_m_s[0] <= 1e-9
