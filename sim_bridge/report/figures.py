@@ -203,6 +203,32 @@ def plot_events(rec: Recording, report: dict[str, Any], path: Path) -> None:
     _save(fig, path)
 
 
+def plot_plan_following(rec: Recording, report: dict[str, Any], path: Path) -> None:
+    """The plan-following error per agent (`plan_following`): one empirical CDF each."""
+    errors = report["per_step"].get("plan_follow_error_m", [])
+    fig, ax = plt.subplots(figsize=(7, 3.5))
+    drawn = False
+    for j, aid in enumerate(rec.agent_ids):
+        v = np.sort([r[j] for r in errors if r[j] is not None])
+        if v.size:
+            ax.step(v, np.arange(1, v.size + 1) / v.size, where="post", color=agent_colour(aid),
+                    label=f"agent {aid}: p50 {np.percentile(v, 50):.2f} m, p95 {np.percentile(v, 95):.2f} m")
+            drawn = True
+    if drawn:
+        ax.legend(fontsize=8, loc="lower right")
+    else:
+        ax.text(0.5, 0.5, "no plans followed", transform=ax.transAxes, ha="center", va="center")
+    ax.set_xlabel("plan-following error at the step boundary ‖p(t+1) − p_plan(t+1)‖ (m)")
+    ax.set_ylabel("fraction of steps")
+    ax.set_xlim(left=0)
+    ax.set_ylim(0, 1.02)
+    ax.grid(alpha=0.3)
+    ax.set_title("plan-following error per agent")
+    fig.tight_layout()
+    fig.savefig(path, dpi=DPI)
+    plt.close(fig)
+
+
 def write_figures(rec: Recording, report: dict[str, Any], out_dir: str | Path) -> list[Path]:
     """All run figures into out_dir; returns their paths."""
     out = Path(out_dir)
@@ -213,8 +239,6 @@ def write_figures(rec: Recording, report: dict[str, Any], out_dir: str | Path) -
     plot_trajectories_3d(rec, paths[1], snapshot_step=snap)
     plot_events(rec, report, paths[2])
     if "plan_follow_error_m" in report["per_step"]:
-        from sim_bridge.report import plan_following
-
         paths.append(out / "plan_following.png")
-        plan_following.plot(rec, report, paths[-1])
+        plot_plan_following(rec, report, paths[-1])
     return paths

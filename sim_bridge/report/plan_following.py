@@ -7,7 +7,6 @@ runner flies its plans exactly (error 0); in SITL it is the autopilot's velocity
 """
 from __future__ import annotations
 
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -41,36 +40,3 @@ def summary(rec: Recording, errors: list[list[float | None]]) -> dict[str, Any]:
                 "max": round(float(a.max()), 4), "n": int(a.size)}
     per = {str(aid): stats([r[j] for r in errors if r[j] is not None]) for j, aid in enumerate(rec.agent_ids)}
     return {"all": stats([e for r in errors for e in r if e is not None]), "per_agent": per}
-
-
-def plot(rec: Recording, report: dict[str, Any], path: Path) -> None:
-    """The distribution per agent: one empirical CDF each."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from sim_bridge.report.figures import DPI, agent_colour
-
-    errors = report["per_step"].get("plan_follow_error_m", [])
-    fig, ax = plt.subplots(figsize=(7, 3.5))
-    drawn = False
-    for j, aid in enumerate(rec.agent_ids):
-        v = np.sort([r[j] for r in errors if r[j] is not None])
-        if v.size:
-            ax.step(v, np.arange(1, v.size + 1) / v.size, where="post", color=agent_colour(aid),
-                    label=f"agent {aid}: p50 {np.percentile(v, 50):.2f} m, p95 {np.percentile(v, 95):.2f} m")
-            drawn = True
-    if drawn:
-        ax.legend(fontsize=8, loc="lower right")
-    else:
-        ax.text(0.5, 0.5, "no plans followed", transform=ax.transAxes, ha="center", va="center")
-    ax.set_xlabel("plan-following error at the step boundary ‖p(t+1) − p_plan(t+1)‖ (m)")
-    ax.set_ylabel("fraction of steps")
-    ax.set_xlim(left=0)
-    ax.set_ylim(0, 1.02)
-    ax.grid(alpha=0.3)
-    ax.set_title("plan-following error per agent")
-    fig.tight_layout()
-    fig.savefig(path, dpi=DPI)
-    plt.close(fig)

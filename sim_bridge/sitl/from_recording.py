@@ -88,7 +88,7 @@ def recording_from_mcap(path: str | Path) -> Recording:
             pos = np.asarray(p.positions_enu)
             rec_plans[r, j, : min(T, len(pos))] = pos[:T]
             rec_solve[r, j] = p.solve_time_s
-            row.append(p.solve_status if p.solve_status in ("optimal", "time_limit") else f"fallback:{p.solve_status}")
+            row.append(p.solve_status if p.solve_status in ("optimal", "time_limit", "recovery") else f"fallback:{p.solve_status}")
         statuses.append(row)
     events += _chaos_events(Path(path).parent / "chaos.jsonl", start_step)
     events = [e for e in events if e["step"] <= len(steps) - 1]
