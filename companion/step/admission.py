@@ -3,8 +3,10 @@
 Schema validity is checked on decode (`companion.schema`); here the receiver decides
 whether a valid message is usable now:
 - spoofed sender: a message under our own id from another session;
-- step window: only steps from `current - 1` (a peer a little behind) to
-  `current + MAX_STEPS_AHEAD` (a peer whose clock runs ahead) are kept;
+- step window: a peer's estimate or plan counts only for the step in progress, `current - 1`
+  (a peer a little behind) to `current + PEER_STEPS_AHEAD` (a peer whose tick came first). A
+  message for a later step is refused, so a forger cannot pre-empt the genuine messages of
+  future steps; radar reports keep the wider `plausibility.MAX_STEPS_AHEAD`;
 - replay: the same content again for an agent and step (or an older plan than the
   newest one held) is dropped;
 - conflict: a second, *different* message of one agent for one step is an
@@ -21,6 +23,9 @@ from companion import plausibility, schema
 
 #: how many steps back the store keeps estimates and plans
 KEEP_STEPS = 3
+#: how far ahead of our step a peer's estimate or plan may be: its tick for the next step may come before ours
+#: (lock-step: the bridge's clock reaches the team one by one; field: clocks agree within the preflight's offset)
+PEER_STEPS_AHEAD = 1
 
 
 def _content(msg: schema.Estimate | schema.Plan) -> dict[str, Any]:
@@ -52,8 +57,9 @@ class PeerStore:
     radar: dict[int, schema.SimRadar] = field(default_factory=dict)
     conflicted: set[tuple[str, int, int]] = field(default_factory=set)  # (kind, step, agent)
 
-    def _window(self, what: str, step: int, current: int | None) -> str | None:
-        if plausibility.step_window(step, current) is not None:
+    def _window(self, what: str, step: int, current: int | None, ahead: int | None = None) -> str | None:
+        if plausibility.step_window(step, current) is not None or \
+                (ahead is not None and current is not None and step > current + ahead):
             return f"future step: {what} for step {step} at step {current}"
         if current is not None and step < current - 1:
             return f"stale step: {what} for step {step} at step {current}"
@@ -73,7 +79,7 @@ class PeerStore:
             return Verdict(False, f"no sender id: {msg.kind} from {msg.sender}")
         if sid == self.own_id:
             return Verdict(False, f"spoofed sender: {msg.kind} under our own id {self.own_id} from another session")
-        if (why := self._window(f"{msg.kind} of agent {sid}", msg.step, current)) is not None:
+        if (why := self._window(f"{msg.kind} of agent {sid}", msg.step, current, PEER_STEPS_AHEAD)) is not None:
             return Verdict(False, why)
         if isinstance(msg, schema.Estimate):
             return self._admit_one("estimate", self.estimates, msg, sid, plausibility.estimate_problem(msg, self.bounds))
