@@ -161,6 +161,8 @@ class Status(_Message):
     #: inputs dropped so far (bad, spoofed, stale or replayed Zenoh messages and refused commands; bad MAVLink)
     zenoh_rejected: Annotated[int, Field(ge=0)] = 0
     mavlink_rejected: Annotated[int, Field(ge=0)] = 0
+    #: step-log records lost to failed writes (disk full): flight goes on, the console shows it
+    log_write_errors: Annotated[int, Field(ge=0)] = 0
 
 
 class Event(_Message):

@@ -40,6 +40,14 @@ log = logging.getLogger(__name__)
 #: niceness added to the solver worker: planning yields the CPU to the setpoint stream and the peer I/O
 #: (the OS scheduler weighs nice 0 about 10x nice 10), so a solve may take its whole budget on a busy computer
 SOLVER_NICE = 10
+#: how long a starting companion looks for a live holder of its agent id before declaring its own token (s)
+CLAIM_WINDOW_S = 1.5
+#: exit code of a companion that refuses to run because its agent id is live elsewhere (`trackjam companion`)
+EXIT_DUPLICATE_ID = 3
+
+
+class DuplicateAgentId(RuntimeError):
+    """Another session already holds this agent's liveliness token: one agent id, one drone (issue 16.3)."""
 
 
 class Companion:
@@ -77,6 +85,8 @@ class Companion:
         #: meanwhile, so the team engages before the mission starts): the newest held tick, then, runs
         self._ready = False
         self._held_tick: tuple[int, float] | None = None
+        self._own_key_samples = 0  # samples under our agent key from another session (a duplicate id)
+        self.log_write_errors = 0  # failed log writes (disk full...): counted, reported once, never fatal
 
     # ------------------------------------------------------------------ setup
     def _open(self, loop: asyncio.AbstractEventLoop) -> None:
@@ -84,10 +94,6 @@ class Companion:
 
         from companion.zenoh_io import open_session, to_loop
 
-        key = load_signing_key(self.cfg.signing_key_file) if self.cfg.signing_key_file else None
-        self.link = AutopilotLink(self.cfg.autopilot_url, self.origin, self.clock.now,
-                                  system_id=self.cfg.system_id or self.id, flavour=self.cfg.flavour, signing_key=key)
-        self.link.start(loop)
         z = self.cfg.zenoh
         self._session = s = open_session(z.listen, z.connect, tls_dir=z.tls_dir, tls_name=f"agent-{self.id}",
                                          mission=self.m)
@@ -96,7 +102,15 @@ class Companion:
                         ("status", K.status(self.m, self.id)), ("event", K.event(self.m, self.id)),
                         ("step_done", K.step_done(self.m, self.id))):
             self._pubs[name] = s.declare_publisher(k)
+        self._claim_agent_id(s)  # before the autopilot link: a duplicate never talks to the vehicle
+        key = load_signing_key(self.cfg.signing_key_file) if self.cfg.signing_key_file else None
+        self.link = AutopilotLink(self.cfg.autopilot_url, self.origin, self.clock.now,
+                                  system_id=self.cfg.system_id or self.id, flavour=self.cfg.flavour, signing_key=key)
+        self.link.start(loop)
         self._handles.append(s.liveliness().declare_token(K.alive(self.m, self.id)))
+        # anything under our own key from another session: a second node with our id (issue 16.3)
+        self._handles.append(s.declare_subscriber(f"trackjam/{self.m}/agent/{self.id}/**",
+                                                  to_loop(loop, self._on_own_key), allowed_origin=zenoh.Locality.REMOTE))
         # peers' data only from other sessions: a sample under our own id is then a spoof, and counted
         for topic in ("estimate", "plan"):
             self._handles.append(s.declare_subscriber(K.agent_all(self.m, topic), to_loop(loop, self._on_sample),
@@ -112,14 +126,53 @@ class Companion:
         log_dir.mkdir(parents=True, exist_ok=True)
         self._log_file = (log_dir / f"agent{self.id}.jsonl").open("a", encoding="utf-8")
 
+    # ------------------------------------------------------------------ identity (one agent id, one drone)
+    def _claim_agent_id(self, s: Any) -> None:
+        """Refuse to run if another session holds `alive/<id>`: ask the team (liveliness query) before declaring
+        ours. Links come up after open, so the query is repeated over CLAIM_WINDOW_S once a peer is linked; the
+        refusal is published as an event under our key, which the holder sees as a second session (`_on_own_key`)."""
+        key = schema.keys.alive(self.m, self.id)
+        zid = str(s.info.zid())
+        deadline = time.monotonic() + CLAIM_WINDOW_S
+        while time.monotonic() < deadline:
+            if list(s.info.peers_zid()):
+                holders = [r.ok for r in s.liveliness().get(key, timeout=0.3) if r.ok is not None]
+                if holders:
+                    reason = (f"agent id {self.id} is already live (liveliness token {key} held by another session); "
+                              f"this session {zid} refuses to run")
+                    self._event("error", f"duplicate agent id: {reason}", "critical")
+                    raise DuplicateAgentId(reason)
+            time.sleep(0.1)
+
+    def _on_own_key(self, key: str, data: bytes, is_put: bool) -> None:
+        """A sample under our own agent key from another session: a second node claims our id. One event per
+        ten such samples at most (the first at once); the machine still drops its estimates and plans as spoofed."""
+        self._own_key_samples += 1
+        if self._own_key_samples % 10 != 1:
+            return
+        said = ""
+        try:
+            msg = schema.decode_from(key, data)
+            if isinstance(msg, schema.Event):
+                said = f" (it says: {msg.text[:300]})"
+        except schema.SchemaError:
+            pass
+        self._event("error", f"duplicate agent id: another session publishes under agent {self.id} ({key}, "
+                             f"{self._own_key_samples} samples){said}", "critical")
+
     def close(self) -> None:
         from companion.zenoh_io import close_session
 
         close_session(self._session, self._handles)
         self._session = None
-        for r in (self.link, self._worker, self._log_file):
+        for r in (self.link, self._worker):
             if r is not None:
                 r.close()
+        if self._log_file is not None:
+            try:
+                self._log_file.close()
+            except OSError as exc:  # the last buffered records could not be written either (already counted)
+                log.warning("closing the step log: %s", exc)
 
     # ------------------------------------------------------------------ into the machine
     def _feed(self, inp: StepInput) -> None:
@@ -277,9 +330,18 @@ class Companion:
                                         category=category, severity=severity, text=text[:1000]))  # type: ignore[arg-type]
 
     def _jlog(self, record: dict[str, Any]) -> None:
-        if self._log_file is not None:
+        """Append one step record. A failed write (disk full, I/O error) never stops the flight (issue 16.6):
+        it is counted (Status.log_write_errors) and reported once as an event; later records are tried again."""
+        if self._log_file is None:
+            return
+        try:
             self._log_file.write(json.dumps(record) + "\n")
             self._log_file.flush()
+        except OSError as exc:
+            self.log_write_errors += 1
+            if self.log_write_errors == 1:
+                self._event("error", f"log write failed ({exc.strerror or exc}): step records are being lost, "
+                                     f"flight continues", "warning")
 
     # ------------------------------------------------------------------ loops
     async def tick_loop(self) -> None:
@@ -333,13 +395,13 @@ class Companion:
                 battery_fraction=st.battery_fraction, last_step=m.last_step,
                 last_step_duration_s=self.last_step_duration, safety_state=m.safety.reason[:40],
                 zenoh_rejected=sum(self.dropped.values()) + sum(m.dropped.values()),
-                mavlink_rejected=sum(self.link.rejected.values())))
+                mavlink_rejected=sum(self.link.rejected.values()), log_write_errors=self.log_write_errors))
             await asyncio.sleep(1.0 / self.cfg.status_rate_hz)
 
     async def run(self) -> None:
         loop = asyncio.get_running_loop()
-        self._open(loop)
         try:
+            self._open(loop)
             # the first P1 in a fresh worker pays for imports and model building (about 1 s): not in step 1
             assert self._worker is not None
             await self._worker.call(pipeline.target_controls, self.machine.tm, np.zeros(6), self.machine.ps.horizon,

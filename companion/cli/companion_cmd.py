@@ -42,7 +42,9 @@ def run(args: argparse.Namespace) -> int:
             print(c.line(), flush=True)
         return 0 if all(c.ok for c in checks) else 1
 
-    from companion.service import Companion
+    import sys
+
+    from companion.service import EXIT_DUPLICATE_ID, Companion, DuplicateAgentId
 
     async def main() -> None:
         comp = Companion(cfg, mission)
@@ -51,5 +53,9 @@ def run(args: argparse.Namespace) -> int:
             loop.add_signal_handler(sig, comp.stop)
         await comp.run()
 
-    asyncio.run(main())
+    try:
+        asyncio.run(main())
+    except DuplicateAgentId as exc:  # one agent id, one drone: the newcomer refuses to run
+        print(f"trackjam companion: refused: {exc}", file=sys.stderr)
+        return EXIT_DUPLICATE_ID
     return 0
