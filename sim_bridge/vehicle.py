@@ -337,7 +337,12 @@ class Vehicle:
                  acceleration_ned: Array | None = None) -> Result:
         """SET_POSITION_TARGET_LOCAL_NED content, already checked finite and in frame by the endpoint.
 
-        Any of position, velocity and acceleration (feedforward), as both flavours take them.
+        Any of position, velocity and acceleration (feedforward), as both flavours take them. Outside the
+        airframe's limits the autopilots' own checks apply: velocity is clamped to the horizontal and vertical
+        maxima (PX4 MPC_XY_VEL_MAX / MPC_Z_VEL_MAX_UP / _DN in PositionControl, ArduCopter WPNAV_SPEED /
+        _UP / _DN in its position controller), also after the position error's feedback, acceleration to
+        ``a_max_m_s2``; ArduCopter ignores a GUIDED position target outside its fence, PX4 takes it and the
+        fence's breach action acts when the vehicle gets there.
         """
         if velocity_ned is None and position_ned is None and acceleration_ned is None:
             return self._deny("setpoint has neither position, velocity nor acceleration")
@@ -346,6 +351,10 @@ class Vehicle:
         if self.config.flavour is Flavour.ARDUPILOT and velocity_ned is None and position_ned is not None \
                 and acceleration_ned is not None:  # ArduCopter's GUIDED has no position + acceleration target
             return Result.denied("setpoint ignored: position with acceleration needs a velocity")
+        fence = self.config.geofence
+        if self.config.flavour is Flavour.ARDUPILOT and position_ned is not None and fence is not None \
+                and not fence.inside(np.asarray(position_ned, float)):  # ArduCopter: DEST_OUTSIDE_FENCE, ignored
+            return Result.denied("setpoint ignored: destination outside the fence")
         v = None if velocity_ned is None else _clip_velocity(np.asarray(velocity_ned, float), self.config)
         p = None if position_ned is None else np.asarray(position_ned, float)
         a = None if acceleration_ned is None else _clip_acceleration(np.asarray(acceleration_ned, float), self.config)
@@ -454,7 +463,7 @@ class Vehicle:
                         return np.zeros(3)  # ArduCopter needs a takeoff first
                     v = sp.velocity_ned if sp.velocity_ned is not None else self.velocity_ned
                     if sp.position_ned is not None:  # position error feedback on top of the velocity feedforward
-                        v = v + (sp.position_ned - self.position_ned) * cfg.hold_gain_1_s
+                        v = _clip_velocity(v + (sp.position_ned - self.position_ned) * cfg.hold_gain_1_s, cfg)
                     if sp.acceleration_ned is not None:
                         v = v + cfg.tau_s * sp.acceleration_ned
                     return v

@@ -7,8 +7,8 @@ whether a valid message is usable now:
   (a peer a little behind) to `current + PEER_STEPS_AHEAD` (a peer whose tick came first). A
   message for a later step is refused, so a forger cannot pre-empt the genuine messages of
   future steps; radar reports keep the wider `plausibility.MAX_STEPS_AHEAD`;
-- replay: the same content again for an agent and step (or an older plan than the
-  newest one held) is dropped;
+- replay: the same content again for an agent and step is dropped (an older plan than
+  the newest held is kept for its step, but the newest stays the one predicted from);
 - conflict: a second, *different* message of one agent for one step is an
   equivocation. Neither is believed for that step (the agent is left out of the
   fusion and its plan predicted), and the conflict is reported as an event;
@@ -84,10 +84,10 @@ class PeerStore:
         if isinstance(msg, schema.Estimate):
             return self._admit_one("estimate", self.estimates, msg, sid, plausibility.estimate_problem(msg, self.bounds))
         prev = self.last_plan.get(sid)
-        if prev is not None and msg.step < prev.step:
-            return Verdict(False, f"replayed step: plan {msg.step} of agent {sid} after {prev.step}")
+        # a plan older than the newest held is kept for its own step (the window already refuses stale replays)
+        # but does not replace the newest: a plan claimed for the next step cannot make the genuine one dropped
         v = self._admit_one("plan", self.plans, msg, sid, plausibility.plan_problem(msg, self.bounds))
-        if v.accepted:
+        if v.accepted and (prev is None or msg.step >= prev.step):
             self.last_plan[sid] = msg
         elif v.conflict and prev is not None and prev.step == msg.step:
             del self.last_plan[sid]  # an equivocating agent's plan is predicted from neither version

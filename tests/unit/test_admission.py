@@ -38,3 +38,11 @@ def test_a_forged_plan_for_the_current_step_is_a_conflict_not_a_replay() -> None
     v = ps.admit(peer_plan(2, 7), 7)
     assert v.conflict and not v.accepted and ps.plan(7, 2) is None and 2 not in ps.last_plan
     assert ps.admit(peer_plan(2, 8), 8).accepted  # the next step is agent 2's own again
+
+
+def test_a_plan_claimed_for_the_next_step_does_not_drop_the_genuine_current_one() -> None:
+    ps = store()
+    assert ps.admit(peer_plan(2, 10, x0=150.0), 9).accepted  # forged, one step ahead
+    v = ps.admit(peer_plan(2, 9), 9)  # agent 2's real plan of the step in progress
+    assert v.accepted and ps.plan(9, 2) is not None and ps.last_plan[2].step == 10
+    assert ps.admit(peer_plan(2, 10), 10).conflict  # and the forged step becomes a conflict, not a belief

@@ -240,3 +240,41 @@ def test_acceleration_only_setpoint_accelerates_and_is_clipped_to_a_max() -> Non
         v.advance(t)
     dv = v.velocity_ned[0] - v0[0]
     assert 0.5 * 4.0 * 0.5 < dv <= 4.0 * 0.5 + 1e-6  # at most a_max for 0.5 s
+
+
+@pytest.mark.parametrize("flavour", [Flavour.PX4, Flavour.ARDUPILOT])
+def test_setpoints_beyond_the_airframe_are_clamped_as_the_autopilots_do(flavour: Flavour) -> None:
+    """90 m/s velocity setpoints (issue 16.7) and a 5 km position target: the speed stays within the airframe's."""
+    v, t = airborne(flavour)
+    cfg = v.config
+    if flavour is Flavour.PX4:
+        v.setpoint(t, np.array([90.0, 0.0, 0.0]), None)
+        assert v.set_mode(t, Mode.OFFBOARD).accepted
+    worst_h = worst_up = worst_down = 0.0
+    for sp, pos in [(np.array([90.0, 0.0, 0.0]), None), (np.array([0.0, 0.0, -90.0]), None),
+                    (np.array([0.0, 0.0, 90.0]), None), (np.zeros(3), np.array([5000.0, 0.0, -30.0]))]:
+        for _ in range(60):
+            t = round(t + 0.05, 9)
+            assert v.setpoint(t, sp, pos).accepted
+            v.advance(t)
+            worst_h = max(worst_h, float(np.hypot(*v.velocity_ned[:2])))
+            worst_up, worst_down = max(worst_up, -float(v.velocity_ned[2])), max(worst_down, float(v.velocity_ned[2]))
+    assert worst_h <= cfg.v_max_h_m_s + 1e-9 and worst_h > 0.9 * cfg.v_max_h_m_s  # clamped, not refused
+    assert worst_up <= cfg.v_max_up_m_s + 1e-9 and worst_down <= cfg.v_max_down_m_s + 1e-9
+
+
+def test_ardupilot_ignores_a_position_target_outside_its_fence_px4_flies_to_the_breach() -> None:
+    fence = Geofence((-100.0, -100.0, -60.0), (100.0, 100.0, 1.0), "hold")
+    far = np.array([5000.0, 0.0, -20.0])
+    v, t = airborne(Flavour.ARDUPILOT, geofence=fence)
+    assert not v.setpoint(t, None, far).accepted
+    fly(v, t, t + 5.0)
+    assert fence.inside(v.position_ned) and np.linalg.norm(v.velocity_ned) < 0.5
+    p, t = airborne(Flavour.PX4, geofence=fence)
+    p.setpoint(t, None, far)
+    assert p.set_mode(t, Mode.OFFBOARD).accepted
+    for _ in range(400):
+        t = round(t + 0.05, 9)
+        p.setpoint(t, None, far)
+        p.advance(t)
+    assert p.mode is not Mode.OFFBOARD and any("Geofence" in n.text for n in p.drain_notices())
