@@ -41,7 +41,7 @@ def test_second_node_with_a_live_agent_id_refuses_and_both_raise_an_event(tmp_pa
         step_then = team.step()
         team.wait(lambda: team.event_since(t0, "duplicate agent id: another session") is not None, 20,
                   "agent 2's duplicate-id event")
-        team.wait(lambda: team.step() >= step_then + 2, 60, "two more steps")
+        team.wait(lambda: team.step() >= step_then + 3, 60, "three more steps")
         newcomer_event = team.event_since(t0, "refuses to run")
         holder_event = team.event_since(t0, "duplicate agent id: another session")
         modes = {i: s.mode for i, s in team.status.items()}
