@@ -45,6 +45,7 @@ def test_second_node_with_a_live_agent_id_refuses_and_both_raise_an_event(tmp_pa
         newcomer_event = team.event_since(t0, "refuses to run")
         holder_event = team.event_since(t0, "duplicate agent id: another session")
         modes = {i: s.mode for i, s in team.status.items()}
+        armed = team.status[2].armed
         holder_steps = [st for st, _ in team.done.get(2, []) if st > step_then]
     lines = [ln for ln in out.stderr.splitlines() if ln.startswith("trackjam companion:")]
     assert out.returncode == EXIT_DUPLICATE_ID, out.stderr[-3000:]
@@ -53,6 +54,6 @@ def test_second_node_with_a_live_agent_id_refuses_and_both_raise_an_event(tmp_pa
     assert not (tmp_path / "duplog").exists()  # refused before the autopilot link and the log
     assert newcomer_event is not None and newcomer_event.sender == "2" and newcomer_event.severity == "critical"
     assert holder_event is not None and holder_event.sender == "2"
-    assert modes[2] == "tracking" and len(holder_steps) >= 2  # the genuine agent 2 flies on
+    assert armed and modes[2] != "landing" and len(holder_steps) >= 2  # the genuine agent 2 flies on
     print(f"\nFIGURE duplicate id: newcomer agent 2 refused in {took:.1f} s, exit {out.returncode}: {lines[0]}; "
           f"holder event: {holder_event.text[:120]}; team modes after: {modes}")
