@@ -121,3 +121,46 @@ def test_sitl_team_flies_over_mtls_acl_and_signed_mavlink(tmp_path: Path) -> Non
     assert not mav_rej and not zen_rej, (mav_rej, zen_rej)  # the team's own traffic passes every check
     print(f"\nFIGURE secure SITL: 2 agents tracked over Zenoh mTLS+ACL and signed MAVLink for {team.step()} steps; "
           f"rogue session links 0; bridge rejections {dict(mav_rej) or 0}/{dict(zen_rej) or 0}")
+
+
+def test_acl_liveliness_only_own_token_and_commands_only_from_the_console(tmp_path: Path) -> None:
+    """Issue 16.2 at the session level: tokens `alive/1` and `alive/9` from agent-2, `alive/9` from the console
+    never reach agent-1's liveliness subscriber (agent-2's own `alive/2` does); a `cmd/all` query from agent-2
+    or the bridge gets no reply, the console's does."""
+    from companion.zenoh_security import generate_team_certs
+
+    certs = tmp_path / "certs"
+    generate_team_certs(certs, 2)
+    seen: list[str] = []
+    lock = threading.Lock()
+
+    def on_alive(s):  # noqa: ANN001
+        with lock:
+            seen.append(str(s.key_expr).rsplit("/", 1)[1])
+
+    ep = "tls/127.0.0.1:20510"
+    sessions = []
+    try:
+        a1 = open_session([ep], [], tls_dir=str(certs), tls_name="agent-1", mission=M)
+        sessions.append(a1)
+        a1.liveliness().declare_subscriber(f"trackjam/{M}/alive/*", on_alive, history=True)
+        a1.declare_queryable(f"trackjam/{M}/cmd/all", lambda q: q.reply(str(q.key_expr), b"ack"))
+        a2, console, bridge = (open_session([], [ep], tls_dir=str(certs), tls_name=n, mission=M)
+                               for n in ("agent-2", "console", "bridge"))
+        sessions += [a2, console, bridge]
+        assert _until(lambda: len(list(a1.info.peers_zid())) == 3)
+        tokens = [console.liveliness().declare_token(f"trackjam/{M}/alive/9")]
+        tokens += [a2.liveliness().declare_token(f"trackjam/{M}/alive/{i}") for i in (1, 9, 2)]
+        assert _until(lambda: "2" in seen)
+        replies = {name: [r.ok.payload.to_bytes() for r in s.get(f"trackjam/{M}/cmd/all", timeout=2.0) if r.ok]
+                   for name, s in (("agent-2", a2), ("bridge", bridge), ("console", console))}
+        with lock:
+            got = list(seen)
+        del tokens
+    finally:
+        for s in reversed(sessions):
+            s.close()
+    assert got == ["2"], got
+    assert replies == {"agent-2": [], "bridge": [], "console": [b"ack"]}, replies
+    print(f"\nFIGURE zenoh ACL: 4 tokens declared (alive/1, alive/9 by agent-2; alive/9 by the console; alive/2) -> "
+          f"seen {got}; cmd/all replies {dict((k, len(v)) for k, v in replies.items())}")
