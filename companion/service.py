@@ -1,6 +1,6 @@
 """The per-drone companion service: the asyncio shell that moves bytes and time for the step machine.
 
-The step protocol (ARCHITECTURE steps 2–6) is `companion.step.StepMachine`, sans-I/O. This
+The step protocol (docs/architecture.md "One planning step", 2–6) is `companion.step.StepMachine`, sans-I/O. This
 shell feeds it decoded Zenoh samples, liveliness, ticks and solver answers, and carries out
 its actions: publish, solve in the worker process, fly the adopted plan, log the finished
 step, wake it at its deadlines. Tasks (one TaskGroup): the setpoint loop (≥ 20 Hz,
@@ -30,8 +30,8 @@ from companion.sdnotify import Notifier
 from companion.setpoints import Flight
 from companion.signing import load_signing_key
 from companion.solver_worker import SolverWorker, WorkerError
-from companion.step.events import (Action, Adopt, Dropped, Joined, Left, Publish, Received, Solve, Solved, StepDone,
-                                   StepInput, Tick, Wake, WaitUntil)
+from companion.step.events import (Action, Adopt, Dropped, FieldScan, Joined, Left, PoseSample, Publish, Received,
+                                   Solve, Solved, StepDone, StepInput, Tick, Wake, WaitUntil)
 from companion.step.machine import StepConfig, StepMachine
 from companion.step.wire import STEP_MESSAGES, decode_sample
 
@@ -106,17 +106,25 @@ class Companion:
         key = load_signing_key(self.cfg.signing_key_file) if self.cfg.signing_key_file else None
         self.link = AutopilotLink(self.cfg.autopilot_url, self.origin, self.clock.now,
                                   system_id=self.cfg.system_id or self.id, flavour=self.cfg.flavour, signing_key=key)
+        if self.cfg.radar_source != "sim":  # a field radar's scans need the vehicle's pose at their time
+            self.link.on_pose = lambda pose: self._feed(PoseSample(pose, self.wait_clock.now()))
         self.link.start(loop)
         self._handles.append(s.liveliness().declare_token(K.alive(self.m, self.id)))
-        # anything under our own key from another session: a second node with our id (issue 16.3)
-        self._handles.append(s.declare_subscriber(f"trackjam/{self.m}/agent/{self.id}/**",
-                                                  to_loop(loop, self._on_own_key), allowed_origin=zenoh.Locality.REMOTE))
+        # what only this companion publishes, from another session: a second node with our id (issue 16.3);
+        # not `agent/<id>/radar_scan`, which a radar driver on this drone publishes from its own session
+        for own in (K.estimate(self.m, self.id), K.plan(self.m, self.id), K.status(self.m, self.id),
+                    K.event(self.m, self.id)):
+            self._handles.append(s.declare_subscriber(own, to_loop(loop, self._on_own_key),
+                                                      allowed_origin=zenoh.Locality.REMOTE))
         # peers' data only from other sessions: a sample under our own id is then a spoof, and counted
         for topic in ("estimate", "plan"):
             self._handles.append(s.declare_subscriber(K.agent_all(self.m, topic), to_loop(loop, self._on_sample),
                                                       allowed_origin=zenoh.Locality.REMOTE))
         self._handles.append(s.declare_subscriber(K.sim_clock(self.m), to_loop(loop, self._on_sample)))
-        self._handles.append(s.declare_subscriber(K.sim_radar(self.m, self.id), to_loop(loop, self._on_sample)))
+        if self.cfg.radar_source == "sim":
+            self._handles.append(s.declare_subscriber(K.sim_radar(self.m, self.id), to_loop(loop, self._on_sample)))
+        elif self.cfg.radar_source == "zenoh":  # any radar driver on this drone, publishing under our id
+            self._handles.append(s.declare_subscriber(K.radar_scan(self.m, self.id), to_loop(loop, self._on_sample)))
         self._handles.append(s.liveliness().declare_subscriber(K.alive_all(self.m), to_loop(loop, self._on_alive),
                                                                history=True))
         for ck in (K.cmd(self.m, self.id), K.cmd(self.m, "all")):
@@ -204,8 +212,13 @@ class Companion:
             if isinstance(self.clock, SimTime):
                 self.clock.set(msg.sim_time_s)
             self._tick(msg.step, msg.sim_time_s)
+        elif isinstance(msg, schema.RadarScan):
+            self._on_scan(msg)
         elif isinstance(msg, STEP_MESSAGES):
             self._feed(Received(msg, self.wait_clock.now(), key))
+
+    def _on_scan(self, scan: schema.RadarScan) -> None:
+        self._feed(FieldScan(scan, self.wait_clock.now()))
 
     def _on_alive(self, key: str, data: bytes, is_put: bool) -> None:
         try:
@@ -400,8 +413,14 @@ class Companion:
 
     async def run(self) -> None:
         loop = asyncio.get_running_loop()
+        radar_link = None
         try:
             self._open(loop)
+            if self.cfg.radar_source == "sapient":
+                from companion.sensing.sapient_server import SapientServer
+
+                radar_link = SapientServer(self.cfg.radar.listen, self.cfg.radar.node_id, self.id, self._on_scan)
+                await radar_link.start()
             # the first P1 in a fresh worker pays for imports and model building (about 1 s): not in step 1
             assert self._worker is not None
             await self._worker.call(pipeline.target_controls, self.machine.tm, np.zeros(6), self.machine.ps.horizon,
@@ -421,6 +440,8 @@ class Companion:
                 for t in tasks:
                     t.cancel()
         finally:
+            if radar_link is not None:
+                radar_link.close()
             if self._wake is not None:
                 self._wake.cancel()
             self.notifier.stopping()

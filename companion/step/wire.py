@@ -13,7 +13,7 @@ STEP_MESSAGES = (schema.Estimate, schema.Plan, schema.SimRadar)
 
 
 def publication(mission: str, agent_id: int, p: Publish) -> tuple[str, bytes]:
-    """(key, payload) of agent `agent_id`'s publication `p` (ARCHITECTURE "Wire contract")."""
+    """(key, payload) of agent `agent_id`'s publication `p` (docs/architecture.md "Wire contract")."""
     key = {"estimate": schema.keys.estimate, "plan": schema.keys.plan, "event": schema.keys.event}[p.topic]
     return key(mission, agent_id), schema.encode(p.msg)
 
