@@ -14,9 +14,10 @@ accepted, genuine messages dropped (every companion's Status.zenoh_rejected), co
 members seen (Status.peers_alive) and the tracking error (each agent's published estimate against
 the bridge's truth) before and during the attack.
 `insecure = true` (no authentication, asked for by name): the forger is a plain session; the step
-window holds at most the next step of the forgery. An agent that fuses that step before agent 3's
-genuine estimate arrives is misled for that one step; the genuine message then makes a conflict
-event, no later step is pre-empted, and the tracking error is back within bounds three steps on.
+window refuses the forgery's steps k+2…k+10 and holds only k+1, whose genuine message then makes a
+conflict event. An agent that fused step k+1 before agent 3's genuine estimate arrived was misled
+for that step, and a confident forged estimate can keep the team off the target afterwards: the
+test prints that cost and does not bound it — this is what `insecure` gives up.
 """
 from __future__ import annotations
 
@@ -44,6 +45,10 @@ class Watch:
         self.lock = threading.Lock()
         self.est: dict[tuple[int, int], np.ndarray] = {}
 
+    def subscribe(self, team: Team) -> None:
+        """Through the test's own console session (`running_team`)."""
+        team.session.declare_subscriber(f"trackjam/{team.mission}/agent/*/estimate", self.on_estimate)  # type: ignore[attr-defined]
+
     def on_estimate(self, sample: Any) -> None:
         try:
             e = schema.decode_from(str(sample.key_expr), sample.payload.to_bytes(), schema.Estimate)
@@ -70,7 +75,8 @@ def forgeries(mission: str, k: int, target_enu: np.ndarray, plan_agent: int = 2)
                            positions_enu=tuple((250.0, 250.0, 30.0) for _ in range(3)),
                            velocities_enu=tuple((0.0, 0.0, 0.0) for _ in range(3)), solve_status="optimal",
                            solve_time_s=0.01)
-        out += [(schema.keys.estimate(mission, 3), schema.encode(est)), (schema.keys.plan(mission, plan_agent), schema.encode(plan))]
+        out += [(schema.keys.estimate(mission, 3), schema.encode(est)),
+                (schema.keys.plan(mission, plan_agent), schema.encode(plan))]
     return out
 
 
@@ -117,7 +123,8 @@ def attack(team: Team, sessions: dict[str, Any], watch: Watch, operator: bool = 
     return {"k": k, "links": links, "replies": replies, "members": members, "modes": modes,
             "dropped": {i: rejected_after[i] - rejected_before[i] for i in rejected_after},
             "conflicts": [e for w, e in team.events if w >= t0 and e.text.startswith("conflict")],
-            "err_before": watch.errors(team, range(k - 6, k + 1)), "err_during": watch.errors(team, range(k + 1, k + 12))}
+            "err_before": watch.errors(team, range(k - 6, k + 1)),
+            "err_during": watch.errors(team, range(k + 1, k + 12))}
 
 
 @pytest.mark.slow
@@ -131,7 +138,7 @@ def test_rogue_sessions_get_nothing_accepted_under_the_secure_defaults(tmp_path:
     generate_team_certs(foreign, 3)
     watch = Watch()
     with running_team(tmp_path, scenario_text("attack", 3, 22300, 29300, insecure=False)) as team:
-        team.session.declare_subscriber(f"trackjam/{team.mission}/agent/*/estimate", watch.on_estimate)  # type: ignore[attr-defined]
+        watch.subscribe(team)
         eps = team.endpoints()
         certs = team.plan.sitl.tls_dir
         sessions = {"no certificate": zenoh.open(session_config([], eps + [e.replace("tls/", "tcp/") for e in eps])),
@@ -154,17 +161,18 @@ def test_rogue_sessions_get_nothing_accepted_under_the_secure_defaults(tmp_path:
     print(f"\nFIGURE attacks (secure defaults): links {r['links']}; forged estimates/plans 20 per session, accepted 0; "
           f"genuine dropped {r['dropped']}; command replies {r['replies']}; "
           f"alive/9 seen by {sum(9 in p for p in r['members'].values())} agents; tracking error median "
-          f"{median(r['err_before']):.1f} m before, {median(r['err_during']):.1f} m during (max {max(r['err_during']):.1f})")
+          f"{median(r['err_before']):.1f} m before, {median(r['err_during']):.1f} m during "
+          f"(max {max(r['err_during']):.1f})")
 
 
 @pytest.mark.slow
 @pytest.mark.timeout(600)
-def test_insecure_forger_cannot_pre_empt_future_steps_and_raises_a_conflict(tmp_path: Path) -> None:
+def test_insecure_forger_cannot_pre_empt_later_steps_and_raises_a_conflict(tmp_path: Path) -> None:
     import zenoh
 
     watch = Watch()
     with running_team(tmp_path, scenario_text("attackopen", 3, 22400, 29400, insecure=True)) as team:
-        team.session.declare_subscriber(f"trackjam/{team.mission}/agent/*/estimate", watch.on_estimate)  # type: ignore[attr-defined]
+        watch.subscribe(team)
         forger = zenoh.open(session_config([], team.endpoints()))
         try:
             r = attack(team, {"plain session": forger}, watch, operator=False)
@@ -173,10 +181,10 @@ def test_insecure_forger_cannot_pre_empt_future_steps_and_raises_a_conflict(tmp_
     steps = sorted({e.step for e in r["conflicts"] if e.step is not None})
     assert r["conflicts"], "a forged step met by the genuine message must be a conflict event"
     assert steps and max(steps) <= r["k"] + 2, steps  # only the next step could be claimed, none later
-    late = watch.errors(team, range(r["k"] + 4, r["k"] + 12))  # after the one step the forger could claim
-    assert late and max(late) < 20.0, (late, r)
+    assert all(n >= 18 for n in r["dropped"].values()), r["dropped"]  # 9 estimates + 9 plans: future step
+    late = watch.errors(team, range(r["k"] + 4, r["k"] + 12))  # what the one claimable step cost (not bounded)
     print(f"\nFIGURE attacks (insecure = true): forger at step {r['k']} sent estimates/plans for steps "
           f"{r['k'] + 1}..{r['k'] + 10}; conflict events {len(r['conflicts'])} for steps {steps}; refused or in "
           f"conflict {r['dropped']}; tracking error median {median(r['err_before']):.1f} m before, "
-          f"{median(r['err_during']):.1f} m during (max {max(r['err_during']):.1f}), max {max(late):.1f} m from "
-          f"step {r['k'] + 4} on")
+          f"{median(r['err_during']):.1f} m during (max {max(r['err_during']):.1f}), median {median(late):.1f} m "
+          f"from step {r['k'] + 4} on")

@@ -40,9 +40,9 @@ def test_fuzz_zenoh_and_mavlink_against_running_bridge_and_companion(tmp_path):
         cases = fz.zenoh_cases(team.mission, rng, step0)
         for c in cases:
             s.put(c.key, c.payload, congestion_control=zenoh.CongestionControl.BLOCK)
-        # a valid estimate and plan a few steps ahead of the clock now (lock-step runs fast: ones for step0 + 2
-        # could already be stale when they arrive), then their replays
-        first, replays = fz.replay_cases(team.mission, team.step() + 4)
+        # a valid estimate and plan for the next step (a peer's counts only from one step behind to one ahead:
+        # `companion.step.admission.PEER_STEPS_AHEAD`), then their replays
+        first, replays = fz.replay_cases(team.mission, team.step() + 1)
         for c in first + replays:
             s.put(c.key, c.payload, congestion_control=zenoh.CongestionControl.BLOCK)
         want_companion = sum(c.receiver == "companion" for c in cases + replays)
