@@ -40,8 +40,10 @@ log = logging.getLogger(__name__)
 #: niceness added to the solver worker: planning yields the CPU to the setpoint stream and the peer I/O
 #: (the OS scheduler weighs nice 0 about 10x nice 10), so a solve may take its whole budget on a busy computer
 SOLVER_NICE = 10
-#: how long a starting companion looks for a live holder of its agent id before declaring its own token (s)
+#: how long a starting companion looks for a live holder of its agent id before declaring its own token (s):
+#: at most CLAIM_WINDOW_S, and CLAIM_SETTLE_S after its first link (gossip links it to the rest of the team)
 CLAIM_WINDOW_S = 1.5
+CLAIM_SETTLE_S = 0.5
 #: exit code of a companion that refuses to run because its agent id is live elsewhere (`trackjam companion`)
 EXIT_DUPLICATE_ID = 3
 
@@ -137,13 +139,15 @@ class Companion:
     # ------------------------------------------------------------------ identity (one agent id, one drone)
     def _claim_agent_id(self, s: Any) -> None:
         """Refuse to run if another session holds `alive/<id>`: ask the team (liveliness query) before declaring
-        ours. Links come up after open, so the query is repeated over CLAIM_WINDOW_S once a peer is linked; the
-        refusal is published as an event under our key, which the holder sees as a second session (`_on_own_key`)."""
+        ours. Links come up after open, so the query is repeated for CLAIM_SETTLE_S after the first link (within
+        CLAIM_WINDOW_S); the refusal is published as an event under our key, which the holder sees as a second
+        session (`_on_own_key`)."""
         key = schema.keys.alive(self.m, self.id)
         zid = str(s.info.zid())
         deadline = time.monotonic() + CLAIM_WINDOW_S
         while time.monotonic() < deadline:
             if list(s.info.peers_zid()):
+                deadline = min(deadline, time.monotonic() + CLAIM_SETTLE_S)
                 holders = [r.ok for r in s.liveliness().get(key, timeout=0.3) if r.ok is not None]
                 if holders:
                     reason = (f"agent id {self.id} is already live (liveliness token {key} held by another session); "
