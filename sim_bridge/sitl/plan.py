@@ -89,13 +89,14 @@ def dump_model(model: Any) -> str:
 
 
 def _field_radar(sitl: SitlIn, aid: int, host: str) -> dict[str, Any]:
-    """The agent config's radar keys: the field path listens for its emulated SAPIENT radar node."""
-    if sitl.radar_path != "sapient":
-        return {}
+    """The agent config's radar keys: its radar link on this agent's host (the many-hosts layout has no
+    loopback between parts); with the field path it listens there for its emulated SAPIENT radar node."""
     f = sitl.field_radar
-    return {"radar_source": "sapient", "radar": FieldRadarIn(
-        listen=f"{host}:{sitl.radar_port_base + aid}", node_id=f"sitl-radar-{aid}",
-        lever_arm_frd_m=list(f.lever_arm_frd_m), mounting_rpy_rad=list(f.mounting_rpy_rad))}
+    radar = FieldRadarIn(listen=f"{host}:{sitl.radar_port_base + aid}", node_id=f"sitl-radar-{aid}",
+                         lever_arm_frd_m=list(f.lever_arm_frd_m), mounting_rpy_rad=list(f.mounting_rpy_rad))
+    if sitl.radar_path != "sapient":
+        return {"radar": radar}
+    return {"radar_source": "sapient", "radar": radar}
 
 
 def load(scenario_path: str | Path) -> ScenarioIn:
