@@ -206,12 +206,17 @@ class MissionIn(Strict):
                            np.diag(t.Q_diag), None if t.goal_m is None else np.asarray(t.goal_m, float),
                            self.obstacle_cuboids())
 
+    def planning_floor_m(self) -> float:
+        """The lowest planned altitude: the area's floor or the safety floor, plus the tracking margin
+        (`planner.obstacle_margin_m`), so a vehicle that overshoots its plan stays above the floor."""
+        return max(self.area.min[2], self.safety.min_altitude_m) + self.planner.obstacle_margin_m
+
     def planner_settings(self) -> PlannerSettings:
         p = self.planner
         return PlannerSettings(self.agent_model(), p.horizon, self.agent_vehicle.v_max_m_s, self.agent_vehicle.u_max_n,
                                self.radar.range_m, self.weights(), p.agent_goal, p.interference_polytope,
                                p.backend, p.mip_gap, self.obstacle_cuboids(), p.qp_limit,
-                               area_lo=(self.area.min[0], self.area.min[1], max(self.area.min[2], self.safety.min_altitude_m)),
+                               area_lo=(self.area.min[0], self.area.min[1], self.planning_floor_m()),
                                area_hi=tuple(self.area.max), min_separation_m=p.min_separation_m,
                                obstacle_inflation_m=p.vehicle_radius_m + p.obstacle_margin_m)
 
