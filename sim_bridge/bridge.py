@@ -333,8 +333,6 @@ class Bridge:
             return
         for r in readings:
             meas = None if r.measurement is None else tuple(float(x) for x in r.measurement)
-            if meas is not None and meas[0] < 0:  # range + noise below 0 next to the target: a radar reads 0
-                meas = (0.0, meas[1], meas[2])
             msg = schema.SimRadar(sender="bridge", time_pertaining=t, time_sent=max(self.now(), 0.0), agent_id=r.agent_id,
                                   step=step, detected=meas is not None, measurement=meas)
             self._pubs[f"radar/{r.agent_id}"].put(schema.encode(msg))

@@ -53,5 +53,6 @@ def simulate(target_pos: Array, agent_pos: Array, radius: float, Sigma: Array, r
     if not bool(detected(target_pos, agent_pos, radius)):
         return None
     y = measure(target_pos, agent_pos) + rng.multivariate_normal(np.zeros(3), Sigma)
+    y[0] = max(y[0], 0.0)  # range + noise next to the target: a radar reads 0, never a negative range
     y[1] = wrap_angle(y[1])
     return y
