@@ -26,6 +26,7 @@ WEIGHT = 1.0  # w1 = w2 = w3
 HORIZON = 5  # T
 PARTICLES = 1500
 P0_DIAG = (2.0, 2.0, 2.0, 0.8, 0.8, 0.8)
+MOTION_MODELS = ("p1",)  # the paper's single target model (eq. target_dynamics with P1's controls)
 
 # --- not in the paper ----------------------------------------------------------------------------------
 #: the drones' solver: the exact structured branch-and-bound; "scip" and "gurobi" are cross-checks
@@ -38,6 +39,8 @@ MIN_SEPARATION_M = 5.0
 VEHICLE_RADIUS_M = 0.5
 OBSTACLE_MARGIN_M = 1.0
 MIP_GAP = 1e-4
+#: re-seed the filter from a return far from every particle (docs/tracking.md); Fig. 4 unchanged over 10 seeds
+RESEED = True
 TARGET_MIP_GAP = 1e-9  # the simulated target's own P1: exact
 GOAL_SIZE_M = (20.0, 20.0, 20.0)
 ORIGIN = (35.1456, 33.4105, 150.0)  # lat, lon (deg), alt (m) of the ENU mission frame

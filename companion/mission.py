@@ -90,13 +90,23 @@ class TargetIn(Strict):
 
     mu0: Vec6  # prior mean of the target state N(μ0, P0)
     P0_diag: PosVec6 = list(D.P0_DIAG)  # prior covariance P0 (diagonal)
-    goal_m: Vec3 | None  # centroid G_o of the goal region; None: unknown (constant-velocity model)
+    #: centroid G_o of the goal region as the agents are told it; absent: unknown (see goal_candidates_m)
+    goal_m: Vec3 | None = None
+    #: candidate goal regions when goal_m is absent: one P1 hypothesis each (`[estimation] motion_models`
+    #: with "p1"); none: a near-constant-velocity model (docs/tracking.md)
+    goal_candidates_m: Annotated[list[Vec3], Field(max_length=16)] = []
     goal_size_m: PosVec3 = list(D.GOAL_SIZE_M)  # extent of the goal region (report and map)
     vehicle: PointMassIn = PointMassIn(v_max_m_s=D.TARGET_V_MAX_M_S, u_max_n=D.TARGET_U_MAX_N)  # its P1 model
     smoothing: NonNeg = D.SMOOTHING  # λ of eq. mission_objective
     Q_diag: PosVec6 = list(D.Q_DIAG)  # process noise Q (diagonal)
     #: simulation only: auto-land after K consecutive steps jammed; None = off
     failsafe_jammed_steps: Annotated[int, Field(ge=1)] | None = None
+
+    @model_validator(mode="after")
+    def _goal(self) -> "TargetIn":
+        if self.goal_m is not None and self.goal_candidates_m:
+            raise ValueError("goal_candidates_m: only when goal_m is absent (the goal is unknown)")
+        return self
 
 
 class RadarIn(Strict):
@@ -136,6 +146,21 @@ class EstimationIn(Strict):
     particles: Annotated[int, Field(ge=10, le=200_000)] = D.PARTICLES
     #: "p1": the target flies P1 toward its goal (Γu kept); "zero_input": u = 0
     target_model: Literal["p1", "zero_input"] = "p1"
+    #: re-seed part of the particle set from a return far from every particle, and from a miss that empties
+    #: the prediction (docs/tracking.md "Re-seeding")
+    reseed: bool = D.RESEED
+    #: the target's motion hypotheses: ["p1"] is the paper's single model; more make the IMM filter
+    #: (interacting multiple models) and mixture prediction of docs/tracking.md (p1, cv, manoeuvre, land)
+    motion_models: Annotated[list[Literal["p1", "cv", "manoeuvre", "land"]], Field(min_length=1, max_length=4)] = \
+        list(D.MOTION_MODELS)
+
+    @model_validator(mode="after")
+    def _models(self) -> "EstimationIn":
+        if len(set(self.motion_models)) != len(self.motion_models):
+            raise ValueError(f"motion_models: each model at most once, got {self.motion_models}")
+        if self.target_model == "zero_input" and self.motion_models != ["p1"]:
+            raise ValueError("motion_models: the zero_input ablation is a single model; use motion_models = ['p1']")
+        return self
 
 
 class SafetyIn(Strict):
@@ -201,7 +226,8 @@ class MissionIn(Strict):
         t = self.target
         return TargetModel(self.target_model(), t.vehicle.v_max_m_s, t.vehicle.u_max_n, t.smoothing,
                            np.diag(t.Q_diag), None if t.goal_m is None else np.asarray(t.goal_m, float),
-                           self.obstacle_cuboids())
+                           self.obstacle_cuboids(),
+                           goal_candidates=tuple(np.asarray(g, float) for g in t.goal_candidates_m))
 
     def planner_settings(self) -> PlannerSettings:
         p = self.planner

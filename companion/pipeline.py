@@ -11,15 +11,17 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Literal
 
 import numpy as np
 from numpy.typing import NDArray
 
-from companion.core.estimation.fusion import fuse_chain
-from companion.core.estimation.particle_filter import (FilterResult, GaussianResetFilter, eap, log_likelihood,
-                                                        normalise, sample_gaussian)
+from companion.core.estimation.fusion import fuse_chain, fuse_chain_with_models
+from companion.core.estimation.imm import (IMMFilter, MixturePrediction, MotionHypothesis,
+                                           default_hypotheses, floor_probabilities, predict_mixture)
+from companion.core.estimation.particle_filter import (FilterResult, GaussianResetFilter, Reseed, eap,
+                                                        log_likelihood, normalise, sample_gaussian)
 from companion.core.estimation.prediction import predict_trajectory
 from companion.core.geometry import Cuboid
 from companion.core.models import PointMassModel
@@ -52,6 +54,8 @@ class TargetModel:
     #: `[estimation] target_model`: "p1" (the paper's Γu terms, ARCHITECTURE "Target motion model") or
     #: "zero_input" (u = 0 with the drag and Q of the model: the paper's eq. state_prediction without Γu, an ablation)
     motion: Literal["p1", "zero_input"] = "p1"
+    #: `target.goal_candidates_m`: candidate goals when `goal` is None (one P1 hypothesis each)
+    goal_candidates: Sequence[Array] = ()
 
 
 @dataclass(frozen=True)
@@ -109,6 +113,91 @@ def initial_estimate(
     w, degenerate = normalise(log_likelihood(particles, measurement, agent_pos, filt.radius, filt.Sigma))
     mean, cov = eap(particles, w)
     return FilterResult(mean, cov, particles, degenerate, float(1.0 / np.sum(w**2)), measurement is not None)
+
+
+def motion_hypotheses(tm: TargetModel, kinds: Sequence[str]) -> tuple[MotionHypothesis, ...] | None:
+    """`[estimation] motion_models` as the IMM's hypotheses; None for the paper's single P1 model.
+
+    The single-model path (the paper's filter and eq. state_prediction) is kept for ["p1"] unless the goal
+    is unknown and candidates are given: then the p1 hypothesis becomes one per candidate ("p1:k"). A p1
+    hypothesis with neither a goal nor candidates is dropped (there is nothing to fly P1 toward).
+    """
+    kinds = tuple(kinds)
+    unknown = tm.goal is None
+    if kinds == ("p1",) and not (unknown and tm.goal_candidates):
+        return None
+    with_p1 = "p1" in kinds and (not unknown or bool(tm.goal_candidates))
+    hyps = default_hypotheses(tm.model, tm.Q, tm.u_max, with_p1=with_p1,
+                              goal_candidates=len(tm.goal_candidates) if unknown else 1)
+    out = tuple(h for h in hyps if h.kind in kinds)
+    if not out:  # only p1 asked for, and no goal at all
+        out = tuple(h for h in hyps if h.kind == "cv")
+    return out
+
+
+def branch_goals(tm: TargetModel, hypotheses: Sequence[MotionHypothesis]) -> tuple[Array, ...]:
+    """The goal of each p1 hypothesis, in hypothesis order: candidate k for "p1:k", the believed goal for "p1"."""
+    goals = []
+    for h in hypotheses:
+        if h.name.startswith("p1:"):
+            goals.append(np.asarray(tm.goal_candidates[int(h.name.split(":")[1])], float))
+        elif h.name == "p1":
+            if tm.goal is None:
+                raise ValueError("a p1 hypothesis needs target.goal_m")
+            goals.append(np.asarray(tm.goal, float))
+    return tuple(goals)
+
+
+def imm_filter(hypotheses: Sequence[MotionHypothesis], Sigma: Array, radius: float, n_particles: int,
+               reseed: bool) -> IMMFilter:
+    return IMMFilter(tuple(hypotheses), np.asarray(Sigma, float), radius, n_particles,
+                     reseed=Reseed() if reseed else None)
+
+
+def single_filter(tm: TargetModel, Sigma: Array, radius: float, n_particles: int, reseed: bool) -> GaussianResetFilter:
+    """The paper's filter (ARCHITECTURE step 3), with the re-seeding of a far return when `reseed`."""
+    return GaussianResetFilter(tm.model, tm.Q, np.asarray(Sigma, float), radius, n_particles,
+                               Reseed() if reseed else None)
+
+
+def probabilities_of(names: Sequence[str], given: Mapping[str, float] | None, fallback: Array) -> Array:
+    """An estimate's `model_probabilities` as the filter's vector (names order); `fallback` when it has none.
+
+    A name the message lacks gets 0, then every entry is floored (`floor_probabilities`), so a peer
+    flying fewer hypotheses cannot veto one.
+    """
+    if given is None:
+        return np.asarray(fallback, float)
+    v = np.array([float(given.get(n, 0.0)) for n in names])  # type: ignore[call-overload]
+    if v.sum() <= 0:
+        return np.asarray(fallback, float)
+    return floor_probabilities(v / v.sum())
+
+
+def fuse_with_models(estimates: Mapping[int, tuple[Array, Array, Array]]) -> tuple[Array, Array, Array]:
+    """Step 4 with the IMM: covariance intersection in agent-id order, the model probabilities pooled with the
+    same ω (`fuse_chain_with_models`)."""
+    return fuse_chain_with_models([(i, np.asarray(m, float), regularise_cov(P), np.asarray(p, float))
+                                   for i, (m, P, p) in estimates.items()])
+
+
+def mixture_prediction(hypotheses: Sequence[MotionHypothesis], mean: Array, cov: Array, probabilities: Array,
+                       p1_controls: Array) -> tuple[MixturePrediction, Array]:
+    """Step 5 with the IMM: the mixture's eq. state_prediction (`predict_mixture`); also each hypothesis'
+    first input, the next filter step's transition.
+
+    `p1_controls` (K, T, 3): P1's controls toward each p1 hypothesis' goal (`branch_goals` order); every other
+    hypothesis has u = 0 (a land hypothesis computes its own feedback).
+    """
+    M = len(hypotheses)
+    pc = np.asarray(p1_controls, float)
+    controls = np.zeros((M, pc.shape[1] if pc.ndim == 3 else 1, 3))
+    k = 0
+    for m, h in enumerate(hypotheses):
+        if h.kind == "p1":
+            controls[m] = pc[k]
+            k += 1
+    return predict_mixture(hypotheses, mean, cov, probabilities, controls), controls[:, 0, :]
 
 
 def fuse(estimates: Mapping[int, tuple[Array, Array]]) -> tuple[Array, Array]:
@@ -196,6 +285,26 @@ class P1Request:
 
 
 @dataclass(frozen=True)
+class P1GoalsRequest:
+    """Solve P1 at the fused estimate toward each of `goals` (the IMM's p1 hypotheses): `solve` answers
+    (controls (K, T, 3), model used per goal: "p1", or "cv" where P1 had no usable plan)."""
+
+    tm: TargetModel
+    mean: Array
+    goals: tuple[Array, ...]
+    horizon: int
+    time_limit_s: float | None
+
+
+def goals_controls(r: P1GoalsRequest) -> tuple[Array, tuple[str, ...]]:
+    if not r.goals:
+        return np.zeros((0, r.horizon, 3)), ()
+    out = [target_controls(replace(r.tm, goal=np.asarray(g, float), motion="p1"), r.mean, r.horizon, r.time_limit_s)
+           for g in r.goals]
+    return np.stack([c for c, _ in out]), tuple(m for _, m in out)
+
+
+@dataclass(frozen=True)
 class P3Request:
     """Solve P3 for one agent (step 6): `solve` answers a `P3Outcome`."""
 
@@ -208,7 +317,7 @@ class P3Request:
     warm_start: Array | None = None
 
 
-SolveRequest = P1Request | P3Request
+SolveRequest = P1Request | P1GoalsRequest | P3Request
 
 
 @dataclass(frozen=True)
@@ -232,9 +341,11 @@ class P3Outcome:
                    np.asarray(r.velocities, float), np.asarray(r.controls, float))
 
 
-def solve(request: SolveRequest) -> tuple[Array, str] | P3Outcome:
+def solve(request: SolveRequest) -> tuple[Array, str] | tuple[Array, tuple[str, ...]] | P3Outcome:
     """Run one solve request (pure, picklable: the companion runs it in its solver process)."""
     if isinstance(request, P1Request):
         return target_controls(request.tm, request.mean, request.horizon, request.time_limit_s)
+    if isinstance(request, P1GoalsRequest):
+        return goals_controls(request)
     return P3Outcome.of(plan(request.ps, request.own_state, request.target_prediction, request.target_goal,
                              request.peer_plans, request.time_limit_s, request.warm_start))

@@ -61,6 +61,7 @@ Finite = Annotated[float, Field(allow_inf_nan=False)]
 NonNeg = Annotated[float, Field(ge=0, allow_inf_nan=False)]
 Time = Annotated[float, Field(ge=0, allow_inf_nan=False)]
 Step = Annotated[int, Field(ge=0)]
+ModelName = Annotated[str, Field(pattern=r"^(p1(:[0-9]{1,2})?|cv|manoeuvre|land)$")]
 AgentId = Annotated[int, Field(ge=1, le=255)]
 Vec3 = tuple[Finite, Finite, Finite]
 Vec6 = tuple[Finite, Finite, Finite, Finite, Finite, Finite]
@@ -107,8 +108,9 @@ class Estimate(_Message):
     detected: bool
     motion_model: Literal["p1", "cv"] = "p1"
     degenerate: bool = False  # all particle weights were zero; the predicted prior was published
-    #: motion-hypothesis probabilities after the update (companion.core.estimation.imm); None: one model
-    model_probabilities: dict[Literal["p1", "cv", "manoeuvre", "land"], NonNeg] | None = None
+    #: motion-hypothesis probabilities after the update (companion.core.estimation.imm); None: one model.
+    #: Keys: p1, cv, manoeuvre, land; "p1:k" for P1 toward goal candidate k (`target.goal_candidates_m`)
+    model_probabilities: Annotated[dict[ModelName, NonNeg], Field(max_length=20)] | None = None
 
     @model_validator(mode="after")
     def _covariance(self) -> "Estimate":

@@ -35,6 +35,7 @@ from sim_bridge.tlog import TlogWriter
 from sim_bridge.udp import LinkAddress, UdpLinks
 from sim_bridge.scenario import ScenarioIn
 from sim_bridge.vehicle import Flavour, Geofence, Vehicle, VehicleConfig
+from sim_bridge import target_behaviour
 from sim_bridge.world import RadarReading, StepTruth, Target, jamming_and_interference, plan_control, radar_readings
 
 log = logging.getLogger(__name__)
@@ -130,6 +131,9 @@ class Bridge:
         self.vehicles = build_vehicles(scenario, self.origin, unix_time())
         seeds = np.random.SeedSequence(scenario.seed).spawn(1 + len(self.vehicles))
         self.target = Target(scenario.target_spec(), np.random.default_rng(seeds[0]))
+        # the target's behaviour (sim_bridge.target_behaviour) as the in-process runner flies it; its own stream
+        behaviour_ss = np.random.SeedSequence(scenario.seed).spawn(2 + len(self.vehicles))[-1]
+        self._behaviour_rng = np.random.default_rng(behaviour_ss)
         self._radar_rngs = {sv.agent_id: np.random.default_rng(s) for sv, s in zip(self.vehicles, seeds[1:])}
         self.Sigma = np.diag(scenario.radar.Sigma_diag)
         self.step = 0
@@ -171,12 +175,28 @@ class Bridge:
                                                          self.target.state.copy())
 
     def _plan(self) -> "asyncio.Future[tuple[np.ndarray, str]]":
+        """The target's P1 at this step toward the goal its behaviour gives (`target_behaviour.goal_at`)."""
+        goal = target_behaviour.goal_at(self.sc.target_behaviour, self._mission_step(), self.target.state,
+                                        self.target.spec.goal)
         if self.target.spec.planner == "none":
             done: asyncio.Future[tuple[np.ndarray, str]] = asyncio.get_running_loop().create_future()
-            done.set_result(plan_control(self.target.spec, self.target.state))
+            done.set_result(plan_control(self.target.spec, self.target.state, goal))
             return done
         return asyncio.get_running_loop().run_in_executor(self._pool, plan_control, self.target.spec,
-                                                          self.target.state.copy())
+                                                          self.target.state.copy(), goal)
+
+    def _target_control(self, planned: tuple[np.ndarray, str]) -> np.ndarray:
+        """The force the target applies this step: its P1's, perturbed by its behaviour (evasive jinks)."""
+        u = self.target.take_control(planned)
+        if self.target.landed:
+            return u
+        return target_behaviour.perturb_control(self.sc.target_behaviour, self._mission_step(), u,
+                                                self.target.spec.u_max, self._behaviour_rng)
+
+    def _mission_step(self) -> int:
+        """Steps since the mission start (`start_s`, after the SITL warm-up): the behaviour's step counter,
+        as the in-process runner's step t."""
+        return max(0, self.step - int(round(self.sc.start_s / self.sc.dt_s)))
 
     def _open_zenoh(self) -> None:
         from companion.zenoh_io import open_session, to_loop
@@ -410,7 +430,7 @@ class Bridge:
             await _drain_pending_io()
             t0 = self.sim_time
             p0 = self.target.state[:3].copy()
-            control = self.target.take_control(await control_task)
+            control = self._target_control(await control_task)
             if t0 + dt > self.sc.start_s + 1e-9:  # held until released (SITL warm-up)
                 self.target.advance(control, bool(truth.jamming))
             p1 = self.target.state[:3].copy()
@@ -449,7 +469,7 @@ class Bridge:
             self.physics(now)
             if now + 1e-9 >= next_step_t:
                 if control_task is not None and truth is not None:
-                    control = self.target.take_control(await control_task)
+                    control = self._target_control(await control_task)
                     if now > self.sc.start_s + 1e-9:
                         self.target.advance(control, bool(truth.jamming))
                     self.step += 1

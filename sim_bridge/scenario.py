@@ -154,8 +154,9 @@ class ScenarioIn(MissionIn):
         sysids = [a.sysid or a.id for a in self.agents]
         if len(set(sysids)) != len(sysids):
             errors.append(f"agents: sysids must be unique, got {sysids}")
-        if self.target.goal_m is None:
-            errors.append("target.goal_m: the simulated target needs a goal to fly P1 to")
+        if self.target.goal_m is None and self.target_behaviour.goal_m is None:
+            errors.append("target.goal_m: the simulated target needs a goal to fly P1 to "
+                          "(or target_behaviour.goal_m when the agents are not told it)")
         if errors:
             raise ValueError("; ".join(errors))
         return self
@@ -179,11 +180,13 @@ class ScenarioIn(MissionIn):
         from sim_bridge.world import TargetSpec
 
         t, b = self.target, self.bridge
-        return TargetSpec(np.asarray(t.mu0, float), np.asarray(t.goal_m, float), np.diag(t.Q_diag),
+        from sim_bridge.target_behaviour import true_goal
+
+        return TargetSpec(np.asarray(t.mu0, float), true_goal(self.target_behaviour, t.goal_m), np.diag(t.Q_diag),
                           t.vehicle.v_max_m_s, t.vehicle.u_max_n, t.smoothing, self.planner.horizon,
                           self.target_model(), self.obstacle_cuboids(),
                           0.0 if t.failsafe_jammed_steps is None else t.failsafe_jammed_steps * self.dt_s,
-                          b.target_solver, b.target_planner, b.target_mip_gap)
+                          b.target_solver, b.target_planner, b.target_mip_gap, floor_z_m=self.area.min[2])
 
 
 def parse_scenario(data: object, source: str | Path = "scenario") -> ScenarioIn:

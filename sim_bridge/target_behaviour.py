@@ -14,9 +14,13 @@ chooses the behaviour and says what the agents are told about the goal:
   [−u_max, u_max]³ is added to P1's each step and the sum clipped to the box;
 * ``kind = "loiter"``      – from ``start_step`` on, the target circles ``loiter_centre_m`` at
   ``loiter_radius_m`` (P1 toward a point ``loiter_lead_rad`` ahead of it on the circle);
-* ``goal_known = false``   – the agents are not given ``target.goal_m``; ``goal_candidates_m``
-  lists the candidate goal regions they are given instead (empty: none).
-The fail-safe landing is the target table's own ``failsafe_jammed_steps``.
+* ``goal_m``               – the simulated target's own goal when it differs from what the agents are
+  told (``target.goal_m``, which may then be absent: an unknown goal, with ``target.goal_candidates_m``).
+
+The fail-safe landing is the target table's own ``failsafe_jammed_steps``; both simulators land the
+target the same way (`landing_control`, `on_ground`): within its own dynamics and force bound, braking
+and descending at `LAND_DESCENT_M_S` (a multirotor's auto-land), with its process noise, until it
+touches the floor of the area, where it stays.
 """
 from __future__ import annotations
 
@@ -25,6 +29,9 @@ from typing import Annotated, Literal
 import numpy as np
 from numpy.typing import NDArray
 from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+from companion.core.estimation.imm import LAND_DESCENT_M_S, feedback_control
+from companion.core.models import PointMassModel
 
 Array = NDArray[np.float64]
 Finite = Annotated[float, Field(allow_inf_nan=False)]
@@ -43,8 +50,7 @@ class TargetBehaviourIn(BaseModel):
     loiter_centre_m: Vec3 | None = None
     loiter_radius_m: Annotated[float, Field(gt=0, allow_inf_nan=False)] = 30.0
     loiter_lead_rad: Annotated[float, Field(gt=0, lt=np.pi, allow_inf_nan=False)] = 0.8
-    goal_known: bool = True
-    goal_candidates_m: list[Vec3] = []
+    goal_m: Vec3 | None = None  # the target's own goal; None: target.goal_m (what the agents are told)
 
     @model_validator(mode="after")
     def _needs(self) -> "TargetBehaviourIn":
@@ -77,3 +83,32 @@ def perturb_control(b: TargetBehaviourIn, step: int, control: Array, u_max: floa
     if b.kind != "evasive" or step < b.start_step:
         return u
     return np.clip(u + rng.uniform(-u_max, u_max, size=3), -u_max, u_max)
+
+
+def true_goal(b: TargetBehaviourIn, told: Array | None) -> Array:
+    """The goal the simulated target flies to: ``[target_behaviour] goal_m``, else ``target.goal_m``."""
+    g = b.goal_m if b.goal_m is not None else told
+    if g is None:
+        raise ValueError("target_behaviour.goal_m: the simulated target needs a goal when target.goal_m is absent")
+    return np.asarray(g, float)
+
+
+def landing_control(model: PointMassModel, state: Array, u_max: float) -> Array:
+    """The fail-safe's force: within ±u_max, toward the velocity (0, 0, −LAND_DESCENT_M_S) (eq. target_dynamics).
+
+    A point mass with the target's force bound cannot stop a 15 m/s flight in one step: it brakes over a few
+    steps while it descends, as a multirotor's auto-land does; the agents' land hypothesis is the same law.
+    """
+    return feedback_control(model, np.asarray(state, float), np.array([0.0, 0.0, -LAND_DESCENT_M_S]), u_max)
+
+
+def on_ground(previous: Array, state: Array, floor_z: float) -> Array:
+    """A landing target's next state: `state`, or at rest on the floor once it reaches it (and from then on)."""
+    prev = np.asarray(previous, float)
+    if prev[2] <= floor_z + 1e-9 and not np.any(prev[3:6]):
+        return prev.copy()
+    x = np.asarray(state, float).copy()
+    if x[2] <= floor_z:
+        x[2] = floor_z
+        x[3:6] = 0.0
+    return x

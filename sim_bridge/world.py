@@ -2,9 +2,11 @@
 
 The target flies P1 to its goal with the agents' own model (eq. target_dynamics):
 x_{t+1} = Φ x_t + Γ u_t + w_t, w_t ~ N(0, Q), u_t the first control of P1 solved at
-the true state. When P1 returns no usable plan the target coasts (u = 0) and the
-world says so. With ``failsafe_jammed_s`` = K > 0 the target lands after K
-consecutive jammed seconds (some agent within R of it) and stays landed.
+the true state, toward its goal or the one its behaviour gives (`sim_bridge.target_behaviour`).
+When P1 returns no usable plan the target coasts (u = 0) and the world says so. With
+``failsafe_jammed_s`` = K > 0 the target lands after K consecutive jammed seconds (some
+agent within R of it), as the in-process runner lands it (`target_behaviour.landing_control`:
+braking and descending within its force bound, process noise kept) and stays on the floor.
 
 Radar per agent (eq. measurement_model, sensing_model): y = h(x, s) + v, v ~ N(0, Σ)
 when ‖x − s‖ ≤ R, else an explicit not-detected. Jamming and interference are
@@ -24,10 +26,10 @@ from companion.core import radar
 from companion.core.geometry import Cuboid
 from companion.core.models import PointMassModel
 from companion.core.planning.p1 import P1Problem, solve_p1
+from sim_bridge import target_behaviour
 
 Array = NDArray[np.float64]
 log = logging.getLogger(__name__)
-LAND_SPEED_M_S = 2.0
 
 
 @dataclass(frozen=True)
@@ -45,6 +47,7 @@ class TargetSpec:
     solver: str = D.BACKEND  # "bnb": exact structured P1 (companion.core.planning.p1_structured); or "scip"
     planner: str = "p1"  # or "none": u = 0
     mip_gap: float = D.TARGET_MIP_GAP  # exact
+    floor_z_m: float = 0.0  # where a landing target comes to rest (the area's floor)
 
 
 @dataclass(frozen=True)
@@ -75,9 +78,9 @@ class Target:
         self.p1_failures = 0
         self._rng = rng
 
-    def plan_control(self, state: Array) -> Array:
-        """u_0 of P1 at `state`, in this process."""
-        return self.take_control(plan_control(self.spec, state))
+    def plan_control(self, state: Array, goal: Array | None = None) -> Array:
+        """u_0 of P1 at `state` (toward `goal`, default the spec's), in this process."""
+        return self.take_control(plan_control(self.spec, state, goal))
 
     def take_control(self, planned: tuple[Array, str]) -> Array:
         """Book-keep a result of :func:`plan_control` (run here or in a worker process)."""
@@ -94,26 +97,24 @@ class Target:
             self.landed = True
             log.info("target fail-safe: landing after %.0f s jammed", self.jammed_s)
         if self.landed:
-            x = self.state.copy()
-            x[3:5] = 0.0
-            x[5] = -LAND_SPEED_M_S if x[2] > 0 else 0.0
-            x[2] = max(0.0, x[2] + x[5] * s.model.dt)
-            if x[2] == 0.0:
-                x[5] = 0.0
-            self.state = x
+            u = target_behaviour.landing_control(s.model, self.state, s.u_max)
+            w = self._rng.multivariate_normal(np.zeros(6), s.Q)
+            self.state = target_behaviour.on_ground(self.state, s.model.step(self.state, u) + w, s.floor_z_m)
             return
         w = self._rng.multivariate_normal(np.zeros(6), s.Q)
         self.state = s.model.step(self.state, control) + w
 
 
-def plan_control(spec: TargetSpec, state: Array) -> tuple[Array, str]:
-    """(u_0 of P1 solved at `state`, "") or (0, why not). Pure and picklable: runs in a worker process,
-    so a slow solve never stalls the bridge's event loop (the solver holds the GIL)."""
+def plan_control(spec: TargetSpec, state: Array, goal: Array | None = None) -> tuple[Array, str]:
+    """(u_0 of P1 solved at `state` toward `goal` (default the spec's), "") or (0, why not). Pure and
+    picklable: runs in a worker process, so a slow solve never stalls the bridge's event loop (the solver
+    holds the GIL)."""
     s = spec
     if s.planner == "none":
         return np.zeros(3), ""
+    g = np.asarray(s.goal if goal is None else goal, float)
     result = solve_p1(P1Problem(s.model, s.horizon, s.v_max, s.u_max, s.smoothing, np.asarray(state, float),
-                                np.asarray(s.goal, float), s.obstacles), backend=s.solver, mip_gap=s.mip_gap)
+                                g, s.obstacles), backend=s.solver, mip_gap=s.mip_gap)
     if not result.usable or result.controls is None:
         return np.zeros(3), f"{result.status}: {result.message}"
     return np.asarray(result.controls[0], dtype=float), ""

@@ -30,6 +30,7 @@ from typing import Any
 import numpy as np
 
 from companion import pipeline, plausibility, schema
+from companion.core.estimation.imm import Belief
 from companion.core.estimation.particle_filter import GaussianResetFilter
 from companion.core.planning.p3 import Weights
 from companion.mission import AgentConfigIn, MissionIn
@@ -84,6 +85,7 @@ class _Step:
     peers: tuple[int, ...] = ()  # live peers at the step's start: the team of this step
     y: Array | None = None
     local: tuple[Array, Array] | None = None
+    own_estimate: schema.Estimate | None = None
     prediction: Array | None = None  # (T, 3) predicted target positions
     slot: Slot | None = None
     request_id: int = 0
@@ -99,9 +101,12 @@ class StepMachine:
         self.dt = mission.dt_s
         self.tm = replace(mission.target_knowledge(), motion=mission.estimation.target_model)
         self.ps = mission.planner_settings()
-        self.filter = GaussianResetFilter(mission.target_model(), np.diag(mission.target.Q_diag),
-                                          np.diag(mission.radar.Sigma_diag), mission.radar.range_m,
-                                          mission.estimation.particles)
+        est, Sigma, R = mission.estimation, np.diag(mission.radar.Sigma_diag), mission.radar.range_m
+        self.filter: GaussianResetFilter = pipeline.single_filter(self.tm, Sigma, R, est.particles, est.reseed)
+        # the IMM (docs/tracking.md) when `[estimation] motion_models` asks for more than the paper's P1 model
+        self.hypotheses = pipeline.motion_hypotheses(self.tm, est.motion_models)
+        self.imm = None if self.hypotheses is None else pipeline.imm_filter(self.hypotheses, Sigma, R, est.particles,
+                                                                            est.reseed)
         self.rng = rng
         self.safety = SafetySupervisor(mission.safety_limits(), mission.safety_timeouts())
         self.bounds = plausibility.Bounds(tuple(mission.area.min), tuple(mission.area.max),  # type: ignore[arg-type]
@@ -113,6 +118,11 @@ class StepMachine:
         self.fused = (np.asarray(mission.target.mu0, float), np.diag(mission.target.P0_diag))
         self.predicted_control = np.zeros(3)
         self.motion_model = "p1"
+        # the IMM's state: fused model probabilities, each hypothesis' first input, this agent's own
+        # model-conditional particle sets (local, never broadcast)
+        self.model_probabilities = None if self.imm is None else self.imm.initial_probabilities()
+        self.model_controls = None if self.imm is None else np.zeros((len(self.imm.hypotheses), 3))
+        self.model_particles: tuple[Array, ...] | None = None
         self.prediction: Array | None = None  # the last step's predicted target positions (T, 3)
         self.tracking = False  # a tracking step ran: the prior is the fused estimate, not N(μ0, P0)
         # times on the mission clock, for the safety supervisor (None: never)
@@ -351,20 +361,38 @@ class StepMachine:
         y = None if r is None or not r.detected or r.measurement is None else np.asarray(r.measurement, float)
         cur.y = y
         pos = cur.state[0:3]
-        if self.tracking:
+        probabilities: dict[str, float] | None = None
+        if self.imm is not None:
+            assert self.model_probabilities is not None and self.model_controls is not None
+            belief = Belief(*self.fused, self.model_probabilities, self.model_particles)
+            res = (self.imm.step(belief, self.model_controls, y, pos, self.rng) if self.tracking
+                   else self.imm.initial_update(belief, y, pos, self.rng))
+            self.model_particles = res.model_particles
+            probabilities = {n: float(p) for n, p in zip(res.model_names, res.model_probabilities)}
+        elif self.tracking:
             res = pipeline.local_estimate(self.filter, *self.fused, self.predicted_control, y, pos, self.rng)
         else:
             res = pipeline.initial_estimate(self.filter, *self.fused, y, pos, self.rng)
         self.tracking = True
         if res.degenerate:
             self._event(out, now, "error", "particle filter degenerate: kept the predicted prior", "warning", cur.step)
+        if res.reseeded:
+            self._event(out, now, "info", f"particle filter re-seeded {res.reseeded} particles from the "
+                        f"{'return' if y is not None else 'miss'}", step=cur.step)
         cov, floored = pipeline.floor_cov(res.cov)
         cur.local = (res.mean, cov)
         cur.record.update(detected=y is not None, degenerate=res.degenerate, cov_floored=floored)
-        out.append(Publish("estimate", schema.Estimate(
+        if res.reseeded:
+            cur.record["reseeded"] = res.reseeded
+        motion = "p1" if self.motion_model == "p1" else "cv"
+        if self.hypotheses is not None:
+            motion = "p1" if any(h.kind == "p1" for h in self.hypotheses) else "cv"
+        msg = schema.Estimate(
             **self._stamp(now, cur.t), step=cur.step, mean_enu=tuple(res.mean), covariance_enu=tuple(map(tuple, cov)),
-            detected=y is not None, motion_model="p1" if self.motion_model == "p1" else "cv",
-            degenerate=res.degenerate)))
+            detected=y is not None, motion_model=motion, degenerate=res.degenerate,
+            model_probabilities=probabilities)
+        cur.own_estimate = msg
+        out.append(Publish("estimate", msg))
         if y is not None:
             self._event(out, now, "detection", "target detected", step=cur.step)
         wait = self.cfg.peer_wait_s if self.cfg.lockstep else max(0.0, cur.start + self.cfg.fuse_window_s / 2 - now)
@@ -374,34 +402,58 @@ class StepMachine:
         """Step 4: covariance intersection over our estimate and the team's of this step; then ask for P1."""
         cur.record["fuse_wait_s"] = now - cur.mark
         assert cur.local is not None
-        ests: dict[int, tuple[Array, Array]] = {self.id: cur.local}
-        for i, e in self.store.estimates.get(cur.step, {}).items():
-            if i in cur.peers:  # a sender without a liveliness token is not a member of the team
+        peers = {i: e for i, e in self.store.estimates.get(cur.step, {}).items()
+                 if i in cur.peers}  # a sender without a liveliness token is not a member of the team
+        if self.imm is None:
+            ests: dict[int, tuple[Array, Array]] = {self.id: cur.local}
+            for i, e in peers.items():
                 ests[i] = (np.asarray(e.mean_enu), np.asarray(e.covariance_enu))
-        self.fused = pipeline.fuse(ests)
+            self.fused = pipeline.fuse(ests)
+            fused_ids = sorted(ests)
+        else:  # every agent pools the broadcast probabilities, its own as sent, so every chain is the same
+            assert cur.own_estimate is not None and self.model_probabilities is not None
+            names, prior_p = self.imm.names, self.model_probabilities
+            ests_m: dict[int, tuple[Array, Array, Array]] = {self.id: (*cur.local, pipeline.probabilities_of(
+                names, cur.own_estimate.model_probabilities, prior_p))}
+            for i, e in peers.items():
+                ests_m[i] = (np.asarray(e.mean_enu), np.asarray(e.covariance_enu),
+                             pipeline.probabilities_of(names, e.model_probabilities, prior_p))
+            mean, cov, p = pipeline.fuse_with_models(ests_m)
+            self.fused, self.model_probabilities = (mean, cov), p
+            cur.record["model_probabilities"] = {n: round(float(v), 4) for n, v in zip(names, p)}
+            fused_ids = sorted(ests_m)
         self.fused_time = cur.t
-        cur.record["fused"] = sorted(ests)
+        cur.record["fused"] = fused_ids
         self._next_request += 1
         cur.request_id = self._next_request
         limit = self.mission.planner.time_limit_s if self.cfg.lockstep else self.cfg.per_solve_budget_s
         deadline = now + limit + self.cfg.solver_grace_s
         self._enter(cur, Phase.PREDICT, now, deadline)
-        out.append(Solve(cur.request_id, pipeline.P1Request(self.tm, self.fused[0], self.ps.horizon,
-                                                            self.cfg.per_solve_budget_s), deadline))
+        request: pipeline.SolveRequest
+        if self.hypotheses is None:
+            request = pipeline.P1Request(self.tm, self.fused[0], self.ps.horizon, self.cfg.per_solve_budget_s)
+        else:
+            request = pipeline.P1GoalsRequest(self.tm, self.fused[0], pipeline.branch_goals(self.tm, self.hypotheses),
+                                              self.ps.horizon, self.cfg.per_solve_budget_s)
+        out.append(Solve(cur.request_id, request, deadline))
 
     def _predicted(self, cur: _Step, now: float, answer: Any, error: str | None, out: list[Action]) -> None:
         """Step 5: the target's predicted trajectory; then the slot schedule and the wait for earlier plans."""
         T = self.ps.horizon
-        if error is not None or answer is None:
-            self._event(out, now, "error", f"P1 prediction: {error}; near-constant-velocity model", "warning", cur.step)
-            controls, model = np.zeros((T, 3)), "cv"
+        if self.hypotheses is not None:
+            self._predicted_mixture(cur, now, answer, error, out)
         else:
-            controls, model = answer
-        controls = np.asarray(controls, float)
-        self.predicted_control, self.motion_model = controls[0], model
-        means, _ = pipeline.predict_target(self.tm, *self.fused, controls, model)
-        cur.prediction = self.prediction = means[:, 0:3]
-        cur.record["motion_model"] = model
+            if error is not None or answer is None:
+                self._event(out, now, "error", f"P1 prediction: {error}; near-constant-velocity model", "warning",
+                            cur.step)
+                controls, model = np.zeros((T, 3)), "cv"
+            else:
+                controls, model = answer
+            controls = np.asarray(controls, float)
+            self.predicted_control, self.motion_model = controls[0], model
+            means, _ = pipeline.predict_target(self.tm, *self.fused, controls, model)
+            cur.prediction = self.prediction = means[:, 0:3]
+            cur.record["motion_model"] = model
         slot = schedule(cur.peers, self.id, cur.t, self.dt, self.cfg.per_solve_budget_s, fuse_s=self.cfg.fuse_window_s)
         cur.slot = slot
         if self.cfg.lockstep:
@@ -409,6 +461,24 @@ class StepMachine:
         else:
             deadline = cur.start + (slot.opens - cur.t)
         self._enter(cur, Phase.PLANS, now, deadline)
+
+    def _predicted_mixture(self, cur: _Step, now: float, answer: Any, error: str | None, out: list[Action]) -> None:
+        """Step 5 with the IMM: P1 toward each p1 hypothesis' goal, the mixture prediction (docs/tracking.md)."""
+        assert self.hypotheses is not None and self.model_probabilities is not None
+        T = self.ps.horizon
+        K = sum(h.kind == "p1" for h in self.hypotheses)
+        if error is not None or answer is None:
+            if K:
+                self._event(out, now, "error", f"P1 prediction: {error}; p1 hypotheses with u = 0", "warning",
+                            cur.step)
+            p1_controls, models = np.zeros((K, T, 3)), ("cv",) * K
+        else:
+            p1_controls, models = answer
+        mix, self.model_controls = pipeline.mixture_prediction(self.hypotheses, *self.fused, self.model_probabilities,
+                                                               np.asarray(p1_controls, float).reshape(K, T, 3))
+        self.motion_model = "imm"
+        cur.prediction = self.prediction = mix.means[:, 0:3]
+        cur.record["motion_model"] = "cv" if K and all(m == "cv" for m in models) else "imm"
 
     def _peer_plans(self, cur: _Step) -> dict[int, Array]:
         """This step's plans of earlier agents; for later (and late earlier) ones their last plan shifted."""

@@ -4,8 +4,8 @@ No MAVLink, no Zenoh, no wall clock: N companion step machines (`companion.step`
 code the drones fly) over an in-memory transport (`companion.step.team`), with ideal
 vehicles and the simulated target and radar. At every step t (time t·Δt):
 1. the target moves by eq. target_dynamics, x_t = Φx + Γu + ω, ω ~ N(0, Q), with u
-   the first control of its own P1 toward its goal (or toward the ground once its
-   fail-safe triggered); each agent's ideal vehicle (the paper's point-mass agent
+   the first control of its own P1 toward its goal (or, once its fail-safe triggered,
+   the landing of `target_behaviour.landing_control`, as the bridge lands it); each agent's ideal vehicle (the paper's point-mass agent
    model, eq. agent_dynamics) is where its adopted plan put it: the plan's first state;
 2. each agent takes a radar measurement with noise Σ when the target is within R;
 3. the team runs one step of the step machines: particle filter, estimates broadcast and
@@ -98,7 +98,7 @@ def run_experiment(sc: ScenarioIn, progress: ProgressFn | None = None,
     Sigma = np.diag(sc.radar.Sigma_diag)
     Q = np.diag(sc.target.Q_diag)
     tmodel = sc.target_model()
-    goal = np.asarray(sc.target.goal_m, dtype=float)
+    goal = target_behaviour.true_goal(sc.target_behaviour, sc.target.goal_m)  # the simulated target's own
     mission = mission_of(sc)
 
     root = np.random.SeedSequence(sc.seed)
@@ -135,7 +135,8 @@ def run_experiment(sc: ScenarioIn, progress: ProgressFn | None = None,
 
     for t in range(K):
         if t > 0:
-            x = tmodel.step(x, target_control) + sample_gaussian(np.zeros(6), Q, 1, target_rng)[0]
+            x_next = tmodel.step(x, target_control) + sample_gaussian(np.zeros(6), Q, 1, target_rng)[0]
+            x = x_next if landing_goal is None else target_behaviour.on_ground(x, x_next, sc.area.min[2])
         agent_pos = S[:, 0:3]
         reports = {j + 1: _radar_report(j + 1, t, t * dt, radar.simulate(x[0:3], agent_pos[j], R, Sigma, radar_rngs[j]))
                    for j in range(N)}
@@ -169,12 +170,13 @@ def run_experiment(sc: ScenarioIn, progress: ProgressFn | None = None,
             landed_step = t
             landing_goal = np.array([x[0], x[1], sc.area.min[2]])
             log.info("t=%d: target jammed for %d steps, fail-safe auto-land", t, k_fs)
-        g = target_behaviour.goal_at(sc.target_behaviour, t, x, goal) if landing_goal is None else landing_goal
-        target_control, ok = _target_control(sc, x, g)
         if landing_goal is None:
+            target_control, ok = _target_control(sc, x, target_behaviour.goal_at(sc.target_behaviour, t, x, goal))
             target_control = target_behaviour.perturb_control(sc.target_behaviour, t, target_control,
                                                               sc.target.vehicle.u_max_n, behaviour_rng)
-        counts["p1_failures"] += not ok
+            counts["p1_failures"] += not ok
+        else:  # the fail-safe, as the bridge lands it (sim_bridge.target_behaviour.landing_control)
+            target_control = target_behaviour.landing_control(tmodel, x, sc.target.vehicle.u_max_n)
 
         rec_true[t], rec_est[t] = x, fused_mean
         rec_std[t] = np.sqrt(np.clip(np.diag(fused_cov), 0.0, None))

@@ -21,8 +21,9 @@ def test_robust_scenarios_load_with_their_behaviour(name, kind):
     if name == "robust_failsafe_landing":
         assert sc.target.failsafe_jammed_steps == 5
     if name == "robust_unknown_goal":
-        assert not sc.target_behaviour.goal_known
-        assert sc.target.goal_m in sc.target_behaviour.goal_candidates_m
+        assert sc.target.goal_m is None  # the agents' mission has no goal, only candidates
+        assert sc.target_behaviour.goal_m in sc.target.goal_candidates_m
+        assert sc.mission_in().target.goal_candidates_m == sc.target.goal_candidates_m  # SITL companions get them
 
 
 def test_the_paper_target_is_untouched_and_draws_nothing():
@@ -70,3 +71,28 @@ def test_behaviour_tables_are_checked():
         tb.TargetBehaviourIn(kind="teleport")
     with pytest.raises(ValidationError):
         tb.TargetBehaviourIn(jink=True)
+
+
+def test_landing_brakes_within_u_max_descends_and_stays_on_the_floor():
+    from companion.core.models import PointMassModel
+
+    model = PointMassModel(1.0, 0.2, 3.25)
+    x = np.array([100.0, 100.0, 8.0, 13.0, 9.0, 0.0])
+    speeds, heights = [], []
+    for _ in range(12):
+        u = tb.landing_control(model, x, 10.0)
+        assert np.all(np.abs(u) <= 10.0 + 1e-12)
+        x = tb.on_ground(x, model.step(x, u), 0.0)
+        speeds.append(np.linalg.norm(x[3:5]))
+        heights.append(x[2])
+    assert all(b <= a + 1e-9 for a, b in zip(speeds, speeds[1:]))  # braking, never faster
+    assert speeds[0] > 5.0  # a point mass with the force bound cannot stop at once
+    assert heights[-1] == 0.0 and np.all(x[3:6] == 0.0)
+    assert np.array_equal(tb.on_ground(x, x + 1.0, 0.0), x)  # landed: noise no longer moves it
+
+
+def test_true_goal_is_the_behaviour_goal_else_the_told_one():
+    assert np.array_equal(tb.true_goal(tb.TargetBehaviourIn(), GOAL), GOAL)
+    assert np.array_equal(tb.true_goal(tb.TargetBehaviourIn(goal_m=[1.0, 2.0, 3.0]), None), [1.0, 2.0, 3.0])
+    with pytest.raises(ValueError, match="target_behaviour.goal_m"):
+        tb.true_goal(tb.TargetBehaviourIn(), None)

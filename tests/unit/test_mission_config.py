@@ -20,7 +20,7 @@ def test_shipped_agent_configs_load(caplog):
 def test_every_shipped_scenario_is_a_mission_file():
     for path in sorted((ROOT / "config/scenarios").glob("*.toml")):
         m = load_mission(path)
-        assert m.target.goal_m is not None and m.planner.backend == "bnb"
+        assert (m.target.goal_m is not None or m.target.goal_candidates_m) and m.planner.backend == "bnb"
         assert m.safety_limits().v_max_m_s <= m.airframe.v_max_m_s
 
 
