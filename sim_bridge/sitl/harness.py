@@ -26,6 +26,7 @@ from companion import pipeline, schema
 from sim_bridge.impair import ImpairError, ImpairSpecError
 from sim_bridge.sitl.netns import NetnsError
 from sim_bridge.sitl.plan import RunPlan, prepare
+from sim_bridge.target_behaviour import true_goal
 from sim_bridge.udp_relay import ImpairedLinks
 
 log = logging.getLogger(__name__)
@@ -325,7 +326,7 @@ def _scenario_info(plan: RunPlan, realtime: bool) -> dict[str, Any]:
     sc = plan.scenario
     return {
         "mission": sc.mission, "dt_s": sc.dt_s, "horizon": sc.planner.horizon, "radius_m": sc.radar.range_m,
-        "agent_ids": [a.id for a in sc.agents], "goal_m": list(sc.target.goal_m),
+        "agent_ids": [a.id for a in sc.agents], "goal_m": [float(v) for v in true_goal(sc.target_behaviour, sc.target.goal_m)],
         "goal_size_m": list(sc.target.goal_size_m), "area_min_m": list(sc.area.min), "area_max_m": list(sc.area.max),
         "obstacles": [[list(o.min), list(o.max)] for o in sc.obstacles], "start_s": plan.sitl.warmup_s,
         "flavours": [a.flavour for a in sc.agents], "realtime": realtime, "seed": sc.seed,
