@@ -41,10 +41,12 @@ from companion.core.models import PointMassModel
 from companion.core.planning.p3 import P3Problem, solve_p3
 from companion.pipeline import shifted_controls
 from sim_bridge import target_behaviour as tb
-from sim_bridge.experiment.runner import _first_control_p1, _Plan, constant_velocity_plan, regularise_cov
 from sim_bridge.experiment.scenario import ScenarioIn, apply_overrides, read_toml, scenario_from_dict
+from sim_bridge.report.recording import Recording
 
 LOST_STEPS = 5
+#: `--loop step --filter paper`: the paper's estimator whatever the scenario file asks for
+PAPER_SETS = ['estimation.motion_models=["p1"]', "estimation.reseed=false"]
 REACQUIRED_STEPS = 3
 
 
@@ -70,17 +72,80 @@ def manoeuvre_step(sc: ScenarioIn, landed_step: int | None) -> int | None:
         return b.switch_step
     if b.kind in ("evasive", "loiter"):
         return b.start_step
-    return 0 if not b.goal_known else None
+    return 0 if sc.target.goal_m is None else None
+
+
+def run_step(sc: ScenarioIn) -> Run:
+    """The real step: `trackjam experiment`'s loop (the step machines), summarised from its recording."""
+    from sim_bridge.experiment.runner import run_experiment
+
+    return run_of_recording(run_experiment(sc), sc)
+
+
+def run_of_recording(rec: Recording, sc: ScenarioIn) -> Run:
+    out = Run()
+    R = sc.radar.range_m
+    for t in range(rec.steps):
+        x, est = rec.target_true[t], rec.target_estimate[t]
+        det = detections_sphere(x[0:3], rec.agent_states[t, :, 0:3], R)
+        out.errors.append(float(np.linalg.norm(est[0:3] - x[0:3])) if np.all(np.isfinite(est[0:3])) else np.inf)
+        out.detected_any.append(bool(det.any()))
+        out.detections.append(int(det.sum()))
+    out.degenerate = int(rec.meta.get("degenerate_filter_updates", 0))
+    out.manoeuvre_step = manoeuvre_step(sc, rec.target_landed_step)
+    return out
+
+
+def run_sitl(path: str, sc: ScenarioIn) -> Run:
+    """A `trackjam sitl` run's MCAP: truth and the team's fused estimate per mission step (the agents' CI chain),
+    not cut at the landing as the report's recording is."""
+    from companion import pipeline, schema
+    from sim_bridge.recorder import read_messages
+
+    truth: dict[int, schema.SimTruth] = {}
+    ests: dict[int, dict[int, schema.Estimate]] = {}
+    for key, _t, data in read_messages(path):
+        try:
+            msg = schema.decode_from(key, data)
+        except schema.SchemaError:
+            continue
+        if isinstance(msg, schema.SimTruth):
+            truth[msg.step] = msg
+        elif isinstance(msg, schema.Estimate) and msg.sender_agent_id is not None:
+            ests.setdefault(msg.step, {})[msg.sender_agent_id] = msg
+    first = min(ests) if ests else 0
+    out, R, landed = Run(), sc.radar.range_m, None
+    fused = None
+    for r, k in enumerate(k for k in sorted(truth) if k >= first):
+        tr = truth[k]
+        if k in ests:
+            fused = pipeline.fuse({i: (np.asarray(e.mean_enu), np.asarray(e.covariance_enu))
+                                   for i, e in ests[k].items()})
+        x = np.asarray(tr.target_state_enu)
+        pos = np.array([a.state_enu[0:3] for a in tr.agents])
+        det = detections_sphere(x[0:3], pos, R) if len(pos) else np.zeros(0, bool)
+        out.errors.append(float(np.linalg.norm(fused[0][0:3] - x[0:3])) if fused is not None else np.inf)
+        out.detected_any.append(bool(det.any()))
+        out.detections.append(int(det.sum()))
+        if tr.target_landed and landed is None:
+            landed = r
+    out.manoeuvre_step = manoeuvre_step(sc, landed)
+    return out
 
 
 def run(sc: ScenarioIn, estimator: str, goal_method: str = "branches") -> Run:
+    """The bench's own loop (estimator swapped). Needs runner internals that the step-machine runner no longer
+    has (`_first_control_p1`, `_Plan`); `--loop step` measures the real step instead."""
+    from sim_bridge.experiment.runner import (  # type: ignore[attr-defined]
+        _first_control_p1, _Plan, constant_velocity_plan, regularise_cov,
+    )
     N, T, dt, K, R = len(sc.agents), sc.planner.horizon, sc.dt_s, sc.duration_steps, sc.radar.range_m
     Sigma, Q = np.diag(sc.radar.Sigma_diag), np.diag(sc.target.Q_diag)
     tmodel, amodel = sc.target_model(), sc.agent_model()
     tv, av, beh = sc.target.vehicle, sc.agent_vehicle, sc.target_behaviour
-    true_goal = np.asarray(sc.target.goal_m, float)
-    known_goal = true_goal if beh.goal_known else None
-    candidates = np.asarray(beh.goal_candidates_m, float).reshape(-1, 3)
+    true_goal = tb.true_goal(beh, sc.target.goal_m)
+    known_goal = None if sc.target.goal_m is None else np.asarray(sc.target.goal_m, float)
+    candidates = np.asarray(sc.target.goal_candidates_m, float).reshape(-1, 3)
 
     root = np.random.SeedSequence(sc.seed)
     target_ss, agents_ss = root.spawn(2)
@@ -117,7 +182,8 @@ def run(sc: ScenarioIn, estimator: str, goal_method: str = "branches") -> Run:
 
     for t in range(K):
         if t > 0:
-            x = tmodel.step(x, target_control) + sample_gaussian(np.zeros(6), Q, 1, target_rng)[0]
+            x_next = tmodel.step(x, target_control) + sample_gaussian(np.zeros(6), Q, 1, target_rng)[0]
+            x = x_next if landing_goal is None else tb.on_ground(x, x_next, sc.area.min[2])
             S = amodel.step(S, applied)
         agent_pos = S[:, 0:3]
         ys = [radar.simulate(x[0:3], agent_pos[j], R, Sigma, radar_rngs[j]) for j in range(N)]
@@ -219,10 +285,11 @@ def run(sc: ScenarioIn, estimator: str, goal_method: str = "branches") -> Run:
         k_fs = sc.target.failsafe_jammed_steps
         if k_fs is not None and landing_goal is None and consecutive_jammed(jam_history) >= k_fs:
             landed_step, landing_goal = t, np.array([x[0], x[1], sc.area.min[2]])
-        g = tb.goal_at(beh, t, x, true_goal) if landing_goal is None else landing_goal
-        u_target, _ = _first_control_p1(sc, x, g, sc.planner.backend)
-        target_control = tb.perturb_control(beh, t, u_target[0], tv.u_max_n, behaviour_rng) \
-            if landing_goal is None else u_target[0]
+        if landing_goal is None:
+            u_target, _ = _first_control_p1(sc, x, tb.goal_at(beh, t, x, true_goal), sc.planner.backend)
+            target_control = tb.perturb_control(beh, t, u_target[0], tv.u_max_n, behaviour_rng)
+        else:
+            target_control = tb.landing_control(tmodel, x, tv.u_max_n)
 
         out.errors.append(float(np.linalg.norm(belief.mean[0:3] - x[0:3])))
         out.estimates.append(belief.mean.tolist())
@@ -274,16 +341,25 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--filter", default="main,imm")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     ap.add_argument("--json", default=None)
+    ap.add_argument("--loop", choices=("bench", "step"), default="bench",
+                    help="step: the real step machines (`trackjam experiment`); --filter then names configs: "
+                         "paper (motion_models=[p1], reseed off) and robust (the scenario's [estimation])")
+    ap.add_argument("--sitl", default=None, metavar="MCAP", help="summarise one `trackjam sitl` run's recording")
     ap.add_argument("--goal", choices=("branches", "velocity"), default="branches",
                     help="unknown goal: one p1 hypothesis per candidate, or the velocity likelihood (goal.py)")
     a = ap.parse_args(argv)
     raw = read_toml(a.scenario)
     results: dict[str, list[dict[str, float | int | None]]] = {}
-    for est in a.filter.split(","):
+    if a.sitl:
+        sc = scenario_from_dict(apply_overrides(raw, a.set), a.scenario)
+        results["sitl"] = [summarise(run_sitl(a.sitl, sc), sc.radar.range_m)]
+    for est in [] if a.sitl else a.filter.split(","):
         results[est] = []
         for seed in _seeds(a.seeds):
-            sc = scenario_from_dict(apply_overrides(raw, [*a.set, f"seed={seed}"]), a.scenario)
-            results[est].append(summarise(run(sc, est, a.goal), sc.radar.range_m))
+            extra = PAPER_SETS if a.loop == "step" and est == "paper" else []
+            sc = scenario_from_dict(apply_overrides(raw, [*a.set, *extra, f"seed={seed}"]), a.scenario)
+            r = run_step(sc) if a.loop == "step" else run(sc, est, a.goal)
+            results[est].append(summarise(r, sc.radar.range_m))
     for est, rows in results.items():
         def col(k: str) -> list[float]:
             return [float(r[k]) for r in rows if r[k] is not None]  # type: ignore[arg-type]
