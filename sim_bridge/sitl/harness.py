@@ -326,7 +326,8 @@ def _scenario_info(plan: RunPlan, realtime: bool) -> dict[str, Any]:
     sc = plan.scenario
     return {
         "mission": sc.mission, "dt_s": sc.dt_s, "horizon": sc.planner.horizon, "radius_m": sc.radar.range_m,
-        "agent_ids": [a.id for a in sc.agents], "goal_m": [float(v) for v in true_goal(sc.target_behaviour, sc.target.goal_m)],
+        "agent_ids": [a.id for a in sc.agents],
+        "goal_m": [float(v) for v in true_goal(sc.target_behaviour, sc.target.goal_m)],  # the target's own
         "goal_size_m": list(sc.target.goal_size_m), "area_min_m": list(sc.area.min), "area_max_m": list(sc.area.max),
         "obstacles": [[list(o.min), list(o.max)] for o in sc.obstacles], "start_s": plan.sitl.warmup_s,
         "flavours": [a.flavour for a in sc.agents], "realtime": realtime, "seed": sc.seed,

@@ -96,3 +96,33 @@ def test_true_goal_is_the_behaviour_goal_else_the_told_one():
     assert np.array_equal(tb.true_goal(tb.TargetBehaviourIn(goal_m=[1.0, 2.0, 3.0]), None), [1.0, 2.0, 3.0])
     with pytest.raises(ValueError, match="target_behaviour.goal_m"):
         tb.true_goal(tb.TargetBehaviourIn(), None)
+
+
+def test_the_bridge_flies_the_behaviour_and_lands_like_the_runner():
+    """SITL's target (sim_bridge.bridge / world) takes the goal of `goal_at` and the jinks of `perturb_control`, and
+    its fail-safe flies `landing_control` to the floor, as the in-process runner's target does."""
+    from sim_bridge.bridge import Bridge
+    from sim_bridge.world import Target, plan_control
+
+    sc = load_scenario(ROOT / "config" / "scenarios" / "robust_evasive.toml")
+    b = Bridge(sc, use_zenoh=False)
+    b.step = sc.target_behaviour.start_step
+    u = np.array([3.0, 3.0, 0.0])
+    got = b._target_control((u, ""))
+    ref = tb.perturb_control(sc.target_behaviour, b.step, u, sc.target.vehicle.u_max_n, np.random.default_rng(
+        np.random.SeedSequence(sc.seed).spawn(2 + len(sc.agents))[-1]))
+    assert np.array_equal(got, ref) and not np.array_equal(got, u)
+
+    sw = load_scenario(ROOT / "config" / "scenarios" / "robust_goal_switch.toml")
+    spec = sw.target_spec()
+    x = np.array([150.0, 150.0, 30.0, 10.0, 10.0, 0.0])
+    g = tb.goal_at(sw.target_behaviour, sw.target_behaviour.switch_step, x, spec.goal)
+    assert np.array_equal(g, sw.target_behaviour.switch_goal_m)
+    assert not np.allclose(plan_control(spec, x, g)[0], plan_control(spec, x)[0])  # the goal reaches P1
+
+    fs = load_scenario(ROOT / "config" / "scenarios" / "robust_failsafe_landing.toml").target_spec()
+    target = Target(fs, np.random.default_rng(0))
+    target.state = np.array([150.0, 150.0, 6.0, 13.0, 0.0, 0.0])
+    for _ in range(fs.failsafe_jammed_s.__int__() + 8):
+        target.advance(np.zeros(3), jammed=True)
+    assert target.landed and target.state[2] == fs.floor_z_m and np.all(target.state[3:6] == 0.0)

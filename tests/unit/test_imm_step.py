@@ -23,8 +23,8 @@ def mission(**estimation: object) -> MissionIn:
 
 
 def unknown_goal(k: int, **estimation: object) -> MissionIn:
-    t = {"mu0": BASE["target"]["mu0"], "goal_candidates_m": [[250.0, 250.0, 30.0], [280.0, 150.0, 30.0],  # type: ignore[index]
-                                                             [150.0, 280.0, 30.0]][:k]}
+    candidates = [[250.0, 250.0, 30.0], [280.0, 150.0, 30.0], [150.0, 280.0, 30.0]][:k]
+    t = {"mu0": [95.0, 95.0, 30.0, 3.0, 3.0, 0.0], "goal_candidates_m": candidates}
     return MissionIn.model_validate({**BASE, "target": t, "estimation": {**BASE["estimation"], **estimation}})
 
 
