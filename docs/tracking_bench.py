@@ -1,6 +1,12 @@
 """Closed-loop tracking bench for docs/tracking.md: the paper's filter against the IMM filter, same loop, same seeds.
 
     python docs/tracking_bench.py config/scenarios/robust_evasive.toml --seeds 0-9 [--filter main,imm] [--json out.json]
+    python docs/tracking_bench.py config/scenarios/robust_evasive.toml --seeds 0-9 --loop step --filter paper,robust
+    python docs/tracking_bench.py config/scenarios/robust_evasive.toml --sitl RUN_DIR/recording.mcap
+
+``--loop step`` measures the real step (`trackjam experiment`'s loop: the step machines the drones fly) with
+the scenario's ``[estimation]`` ("robust") or the paper's (``paper``: motion_models = ["p1"], reseed off);
+``--sitl`` summarises one `trackjam sitl` run. Without them:
 
 The loop is the in-process experiment's (sim_bridge.experiment.runner, same random
 streams, P3 by the scenario's backend), with the target's behaviour from the scenario's
@@ -39,7 +45,10 @@ from companion.core.estimation.prediction import predict_trajectory
 from companion.core.metrics import consecutive_jammed, detections_sphere
 from companion.core.models import PointMassModel
 from companion.core.planning.p3 import P3Problem, solve_p3
-from companion.pipeline import shifted_controls
+from companion.core.planning.p1 import P1Problem, solve_p1
+from companion.pipeline import floor_cov, shifted_controls
+from companion.slots import constant_velocity_plan as cv_plan
+from companion.slots import predicted_plan
 from sim_bridge import target_behaviour as tb
 from sim_bridge.experiment.scenario import ScenarioIn, apply_overrides, read_toml, scenario_from_dict
 from sim_bridge.report.recording import Recording
@@ -73,6 +82,38 @@ def manoeuvre_step(sc: ScenarioIn, landed_step: int | None) -> int | None:
     if b.kind in ("evasive", "loiter"):
         return b.start_step
     return 0 if sc.target.goal_m is None else None
+
+
+def _first_control_p1(sc: ScenarioIn, state: np.ndarray, goal: np.ndarray, backend: str) -> tuple[np.ndarray, bool]:
+    """P1's controls (T, 3) from `state` toward `goal` (the speed clipped to v_max first); zeros and False if none."""
+    tv = sc.target.vehicle
+    s = np.array(state, float)
+    s[3:6] = np.clip(s[3:6], -tv.v_max_m_s, tv.v_max_m_s)
+    res = solve_p1(P1Problem(sc.target_model(), sc.planner.horizon, tv.v_max_m_s, tv.u_max_n, sc.target.smoothing, s,
+                             np.asarray(goal, float), sc.obstacle_cuboids()), backend=backend, mip_gap=1e-6)
+    if not res.usable or res.controls is None:
+        return np.zeros((sc.planner.horizon, 3)), False
+    return np.asarray(res.controls, float), True
+
+
+@dataclass
+class _Plan:
+    positions: np.ndarray
+    velocities: np.ndarray
+    controls: np.ndarray
+
+    def shifted(self, dt: float) -> "_Plan":
+        pos, vel = predicted_plan(self.positions, self.velocities, dt)
+        return _Plan(pos, vel, np.vstack([self.controls[1:], self.controls[-1:]]))
+
+
+def constant_velocity_plan(state: np.ndarray, T: int, dt: float) -> _Plan:
+    pos, vel = cv_plan(np.asarray(state, float), T, dt)
+    return _Plan(pos, vel, np.zeros((T, 3)))
+
+
+def regularise_cov(P: np.ndarray) -> tuple[np.ndarray, bool]:
+    return floor_cov(P)
 
 
 def run_step(sc: ScenarioIn) -> Run:
@@ -134,11 +175,7 @@ def run_sitl(path: str, sc: ScenarioIn) -> Run:
 
 
 def run(sc: ScenarioIn, estimator: str, goal_method: str = "branches") -> Run:
-    """The bench's own loop (estimator swapped). Needs runner internals that the step-machine runner no longer
-    has (`_first_control_p1`, `_Plan`); `--loop step` measures the real step instead."""
-    from sim_bridge.experiment.runner import (  # type: ignore[attr-defined]
-        _first_control_p1, _Plan, constant_velocity_plan, regularise_cov,
-    )
+    """The bench's own loop: the in-process experiment's loop with the estimator swapped (`--loop bench`)."""
     N, T, dt, K, R = len(sc.agents), sc.planner.horizon, sc.dt_s, sc.duration_steps, sc.radar.range_m
     Sigma, Q = np.diag(sc.radar.Sigma_diag), np.diag(sc.target.Q_diag)
     tmodel, amodel = sc.target_model(), sc.agent_model()
