@@ -136,15 +136,16 @@ def motion_hypotheses(tm: TargetModel, kinds: Sequence[str]) -> tuple[MotionHypo
 
 
 def branch_goals(tm: TargetModel, hypotheses: Sequence[MotionHypothesis]) -> tuple[Array, ...]:
-    """The goal of each p1 hypothesis, in hypothesis order: candidate k for "p1:k", the believed goal for "p1"."""
+    """The goal of each p1 hypothesis, in hypothesis order: candidate k for "p1:k", the believed goal (an operator's
+    `set_goal` included) for "p1"."""
     goals = []
     for h in hypotheses:
         if h.name.startswith("p1:"):
             goals.append(np.asarray(tm.goal_candidates[int(h.name.split(":")[1])], float))
-        elif h.name == "p1":
-            if tm.goal is None:
-                raise ValueError("a p1 hypothesis needs target.goal_m")
-            goals.append(np.asarray(tm.goal, float))
+        elif h.name == "p1":  # the believed goal, or the only candidate
+            if tm.goal is None and not tm.goal_candidates:
+                raise ValueError("a p1 hypothesis needs target.goal_m or target.goal_candidates_m")
+            goals.append(np.asarray(tm.goal if tm.goal is not None else tm.goal_candidates[0], float))
     return tuple(goals)
 
 

@@ -36,6 +36,8 @@ def test_the_paper_model_is_the_single_filter_and_more_models_the_imm():
         == ("p1", "land")  # the filter's own order
     # an unknown goal with candidates: one p1 hypothesis per candidate, even for the paper's ["p1"]
     assert StepMachine(StepConfig(1), unknown_goal(3), np.random.default_rng(0)).imm.names == ("p1:0", "p1:1", "p1:2")
+    one = StepMachine(StepConfig(1), unknown_goal(1, motion_models=ALL), np.random.default_rng(0))
+    assert [g.tolist() for g in pipeline.branch_goals(one.tm, one.hypotheses)] == [[250.0, 250.0, 30.0]]
     # no goal, no candidates: p1 has nothing to fly to and is dropped
     names = StepMachine(StepConfig(1), unknown_goal(0, motion_models=ALL), np.random.default_rng(0)).imm.names
     assert names == ("cv", "manoeuvre", "land")
