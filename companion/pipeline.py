@@ -1,4 +1,4 @@
-"""One agent's planning step as pure functions (ARCHITECTURE "One planning step").
+"""One agent's planning step as pure functions (docs/architecture.md, "One planning step").
 
 estimate → fuse → predict → plan, arrays in and arrays out. The step machine
 (`companion.step`) calls these; the companion service and the in-process
@@ -20,7 +20,7 @@ from numpy.typing import NDArray
 from companion.core.estimation.fusion import fuse_chain, fuse_chain_with_models
 from companion.core.estimation.imm import (IMMFilter, MixturePrediction, MotionHypothesis,
                                            default_hypotheses, floor_probabilities, predict_mixture)
-from companion.core.estimation.particle_filter import (FilterResult, GaussianResetFilter, Reseed, eap,
+from companion.core.estimation.particle_filter import (Covered, FilterResult, GaussianResetFilter, Reseed, eap,
                                                         log_likelihood, normalise, sample_gaussian)
 from companion.core.estimation.prediction import predict_trajectory
 from companion.core.geometry import Cuboid
@@ -51,7 +51,7 @@ class TargetModel:
     Q: Array
     goal: Array | None  # None: goal unknown -> near-constant-velocity model
     obstacles: Sequence[Cuboid] = ()
-    #: `[estimation] target_model`: "p1" (the paper's Γu terms, ARCHITECTURE "Target motion model") or
+    #: `[estimation] target_model`: "p1" (the paper's Γu terms, docs/architecture.md "Target motion model") or
     #: "zero_input" (u = 0 with the drag and Q of the model: the paper's eq. state_prediction without Γu, an ablation)
     motion: Literal["p1", "zero_input"] = "p1"
     #: `target.goal_candidates_m`: candidate goals when `goal` is None (one P1 hypothesis each)
@@ -98,19 +98,21 @@ def regularise_cov(cov: Array) -> Array:
 def local_estimate(
     filt: GaussianResetFilter, prior_mean: Array, prior_cov: Array, predicted_control: Array,
     measurement: Array | None, agent_pos: Array, rng: np.random.Generator,
+    Sigma: Array | None = None, covered: Covered | None = None,
 ) -> FilterResult:
-    """Step 3: the particle filter from the last fused Gaussian."""
-    return filt.step(prior_mean, prior_cov, predicted_control, measurement, agent_pos, rng)
+    """Step 3: the particle filter from the last fused Gaussian (a field radar: its return's Σ, the volume it covered)."""
+    return filt.step(prior_mean, prior_cov, predicted_control, measurement, agent_pos, rng, Sigma, covered)
 
 
 def initial_estimate(
     filt: GaussianResetFilter, prior_mean: Array, prior_cov: Array, measurement: Array | None, agent_pos: Array,
-    rng: np.random.Generator,
+    rng: np.random.Generator, Sigma: Array | None = None, covered: Covered | None = None,
 ) -> FilterResult:
     """Step 3 at the first tracking step: the prior N(μ0, P0) already holds for x at this time (the mission's
     `start_s`), so the filter weights samples of it without a transition (eq. particle_filter, update only)."""
     particles = sample_gaussian(prior_mean, prior_cov, filt.n_particles, rng)
-    w, degenerate = normalise(log_likelihood(particles, measurement, agent_pos, filt.radius, filt.Sigma))
+    w, degenerate = normalise(log_likelihood(particles, measurement, agent_pos, filt.radius,
+                                             filt.Sigma if Sigma is None else Sigma, covered))
     mean, cov = eap(particles, w)
     return FilterResult(mean, cov, particles, degenerate, float(1.0 / np.sum(w**2)), measurement is not None)
 
@@ -231,7 +233,7 @@ def predict_target(tm: TargetModel, mean: Array, cov: Array, controls: Array, mo
     """Step 5: predicted target means (T, 6) and covariances over the horizon (eq. state_prediction).
 
     Two zero-input variants, on purpose: "cv" is the fallback when the target's goal is unknown
-    (ARCHITECTURE "Target motion model"): a target that keeps its speed, so the drag goes and Q
+    (docs/architecture.md "Target motion model"): a target that keeps its speed, so the drag goes and Q
     is inflated 4x for the unmodelled manoeuvres; "zero_input" is the paper's prediction with
     u = 0 in the model as it is (drag and Q kept), the ablation that loses the target.
     """

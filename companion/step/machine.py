@@ -1,4 +1,4 @@
-"""One agent's planning step as a sans-I/O state machine (ARCHITECTURE "One planning step", steps 2–6).
+"""One agent's planning step as a sans-I/O state machine (docs/architecture.md "One planning step", 2–6).
 
 Inputs (`companion.step.events`): a tick per step, radar reports, peers' estimates and plans,
 liveliness join/leave, solver answers, wake-ups; operator commands through `command`. Answers
@@ -31,14 +31,17 @@ import numpy as np
 
 from companion import pipeline, plausibility, schema
 from companion.core.estimation.imm import Belief
-from companion.core.estimation.particle_filter import GaussianResetFilter
+from companion.core.estimation.particle_filter import Covered, GaussianResetFilter
 from companion.core.planning.p3 import Weights
 from companion.mission import AgentConfigIn, MissionIn
 from companion.safety import SafetyDecision, SafetyInputs, SafetySupervisor
 from companion.slots import Slot, constant_velocity_plan, predicted_plan, schedule
+from companion.sensing import field_radar
+from companion.sensing.field_radar import FieldRadarState
+from companion.sensing.transform import Mounting
 from companion.step.admission import PeerStore
-from companion.step.events import (Action, Adopt, Dropped, Joined, Left, Publish, Received, Solve, Solved, StepDone,
-                                   StepInput, Tick, Wake, WaitUntil)
+from companion.step.events import (Action, Adopt, Dropped, FieldScan, Joined, Left, PoseSample, Publish, Received,
+                                   Solve, Solved, StepDone, StepInput, Tick, Wake, WaitUntil)
 
 Array = pipeline.Array
 log = logging.getLogger(__name__)
@@ -51,6 +54,10 @@ class StepConfig:
     agent_id: int
     lockstep: bool = True  # someone (the bridge, the runner) waits for the team: waits bounded by peer_wait_s
     radar_per_step: bool = True  # radar reports carry the step (the simulated radar); False: newest fresh report
+    #: "sim": the bridge's world-frame SimRadar; "zenoh"/"sapient": a field radar's scans (FieldScan inputs)
+    radar_source: str = "sim"
+    mounting: Mounting = Mounting()
+    radar_max_age_s: float = 1.0
     peer_wait_s: float = 2.0
     fuse_window_s: float = 0.3
     per_solve_budget_s: float = 0.5
@@ -60,7 +67,12 @@ class StepConfig:
     def of(cls, cfg: AgentConfigIn) -> "StepConfig":
         sim = cfg.clock == "sim"
         return cls(cfg.agent_id, lockstep=sim and cfg.lockstep, radar_per_step=sim, peer_wait_s=cfg.peer_wait_s,
-                   fuse_window_s=cfg.fuse_window_s, per_solve_budget_s=cfg.per_solve_budget_s)
+                   fuse_window_s=cfg.fuse_window_s, per_solve_budget_s=cfg.per_solve_budget_s,
+                   radar_source=cfg.radar_source, mounting=cfg.radar.mounting(), radar_max_age_s=cfg.radar.max_age_s)
+
+    @property
+    def field_radar(self) -> bool:
+        return self.radar_source != "sim"
 
 
 class Phase(str, enum.Enum):
@@ -135,6 +147,7 @@ class StepMachine:
         self.last_tick: int | None = None  # newest step ticked
         self.last_step: int | None = None  # newest step finished
         self._radar_latest: tuple[schema.SimRadar, float] | None = None  # radar_per_step False: report, arrival
+        self.field = FieldRadarState()  # a field radar's scans awaiting the next step
         self._clock_ref: tuple[float, float] | None = None  # (mission time, `now`) of the newest tick started
         self._cur: _Step | None = None
         self._pending: Tick | None = None
@@ -147,6 +160,10 @@ class StepMachine:
             self._on_tick(inp, out)
         elif isinstance(inp, Received):
             self._on_received(inp, out)
+        elif isinstance(inp, FieldScan):
+            field_radar.accept(self.field, [inp.scan])
+        elif isinstance(inp, PoseSample):
+            self.field.poses.add(inp.pose)
         elif isinstance(inp, Joined):
             if inp.agent_id != self.id:
                 self.live.add(inp.agent_id)
@@ -318,7 +335,10 @@ class StepMachine:
             phase = cur.phase
             try:
                 if phase is Phase.RADAR:
-                    if self.cfg.radar_per_step and cur.step not in self.store.radar and now < cur.deadline:
+                    if self.cfg.field_radar:
+                        if self.cfg.lockstep and not field_radar.ready_for(self.field, cur.t) and now < cur.deadline:
+                            break
+                    elif self.cfg.radar_per_step and cur.step not in self.store.radar and now < cur.deadline:
                         break
                     self._estimate(cur, now, out)
                 elif phase is Phase.ESTIMATES:
@@ -353,26 +373,32 @@ class StepMachine:
     def _estimate(self, cur: _Step, now: float, out: list[Action]) -> None:
         """Step 3: the particle filter, then publish our estimate (step 4's input for the team)."""
         cur.record["radar_wait_s"] = now - cur.mark
-        if self.cfg.radar_per_step:
-            r = self.store.radar.pop(cur.step, None)
-        else:
-            latest, self._radar_latest = self._radar_latest, None
-            r = latest[0] if latest is not None and now - latest[1] <= self.dt else None
-        y = None if r is None or not r.detected or r.measurement is None else np.asarray(r.measurement, float)
-        cur.y = y
         pos = cur.state[0:3]
+        Sigma: Array | None = None
+        covered: Covered | None = None
+        if self.cfg.field_radar:
+            y, Sigma, covered = self._field_radar(cur, pos)
+        else:
+            if self.cfg.radar_per_step:
+                r = self.store.radar.pop(cur.step, None)
+            else:
+                latest, self._radar_latest = self._radar_latest, None
+                r = latest[0] if latest is not None and now - latest[1] <= self.dt else None
+            y = None if r is None or not r.detected or r.measurement is None else np.asarray(r.measurement, float)
+        cur.y = y
         probabilities: dict[str, float] | None = None
         if self.imm is not None:
             assert self.model_probabilities is not None and self.model_controls is not None
             belief = Belief(*self.fused, self.model_probabilities, self.model_particles)
-            res = (self.imm.step(belief, self.model_controls, y, pos, self.rng) if self.tracking
-                   else self.imm.initial_update(belief, y, pos, self.rng))
+            res = (self.imm.step(belief, self.model_controls, y, pos, self.rng, Sigma, covered) if self.tracking
+                   else self.imm.initial_update(belief, y, pos, self.rng, Sigma, covered))
             self.model_particles = res.model_particles
             probabilities = {n: float(p) for n, p in zip(res.model_names, res.model_probabilities)}
         elif self.tracking:
-            res = pipeline.local_estimate(self.filter, *self.fused, self.predicted_control, y, pos, self.rng)
+            res = pipeline.local_estimate(self.filter, *self.fused, self.predicted_control, y, pos, self.rng, Sigma,
+                                          covered)
         else:
-            res = pipeline.initial_estimate(self.filter, *self.fused, y, pos, self.rng)
+            res = pipeline.initial_estimate(self.filter, *self.fused, y, pos, self.rng, Sigma, covered)
         self.tracking = True
         if res.degenerate:
             self._event(out, now, "error", "particle filter degenerate: kept the predicted prior", "warning", cur.step)
@@ -397,6 +423,20 @@ class StepMachine:
             self._event(out, now, "detection", "target detected", step=cur.step)
         wait = self.cfg.peer_wait_s if self.cfg.lockstep else max(0.0, cur.start + self.cfg.fuse_window_s / 2 - now)
         self._enter(cur, Phase.ESTIMATES, now, now + wait)
+
+    def _field_radar(self, cur: _Step, pos: Array) -> tuple[Array | None, Array | None, Covered | None]:
+        """The field radar's verdict for this step against the prior the filter will predict (eq. state_prediction)."""
+        model = self.filter.model
+        mean, cov = self.fused
+        if self.tracking:
+            mean = model.step(mean, self.predicted_control)
+            cov = model.Phi @ cov @ model.Phi.T + self.filter.Q
+        verdict = field_radar.select(self.field, self.cfg.mounting, cur.t, pos, mean, cov, self.cfg.radar_max_age_s)
+        cur.record.update(radar=verdict.kind, radar_clutter=verdict.clutter,
+                          radar_refused=dict(self.field.refused))
+        if verdict.ret is not None:
+            cur.record["radar_age_s"] = round(verdict.ret.age_s, 4)
+        return field_radar.filter_inputs(verdict, self.cfg.mounting)
 
     def _fuse(self, cur: _Step, now: float, out: list[Action]) -> None:
         """Step 4: covariance intersection over our estimate and the team's of this step; then ask for P1."""
@@ -501,7 +541,7 @@ class StepMachine:
         return peers
 
     def _solve_p3(self, cur: _Step, now: float, out: list[Action]) -> None:
-        """Step 6: P3 with the peers' plans (ARCHITECTURE: sequential planning)."""
+        """Step 6: P3 with the peers' plans (docs/architecture.md "One planning step", 6)."""
         assert cur.prediction is not None and cur.slot is not None
         cur.record["plan_wait_s"] = now - cur.mark
         peers = self._peer_plans(cur)
@@ -518,7 +558,7 @@ class StepMachine:
             pipeline.shifted_controls(self.my_controls, self.ps.horizon)), deadline))
 
     def _planned(self, cur: _Step, now: float, result: Any, error: str | None, out: list[Action]) -> None:
-        """The P3 answer, or the fallback: the previous plan shifted, else hold (ARCHITECTURE "One planning step")."""
+        """The P3 answer, or the fallback: the previous plan shifted, else hold (docs/architecture.md "One planning step")."""
         T = self.ps.horizon
         if error is None and not isinstance(result, pipeline.P3Outcome):
             error = f"not a P3 answer: {type(result).__name__}"

@@ -1,4 +1,4 @@
-"""The plan's continuous-time profile: the reference the tracker flies (ARCHITECTURE step 7).
+"""The plan's continuous-time profile: the reference the tracker flies (docs/architecture.md "One planning step", 7).
 
 A plan adopted at step start t gives the agent's positions and velocities at the
 step boundaries t + kΔt, k = 1..T (eq. agent_dynamics, s_{t+k|t}); the state the

@@ -1,4 +1,4 @@
-"""PlanTracker: the adopted plan in, a 20 Hz setpoint out (ARCHITECTURE step 7 "Fly the plan"), sans-I/O.
+"""PlanTracker: the adopted plan in, a 20 Hz setpoint out (docs/architecture.md "One planning step", 7), sans-I/O.
 
 The shell calls `adopt` once per planning step and `setpoint` at the stream's rate;
 both take plain arrays and `now` (s, on the injected clock), neither reads a clock

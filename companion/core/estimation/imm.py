@@ -17,7 +17,7 @@ over hypotheses m (default `default_hypotheses`):
 Each agent keeps one particle set per hypothesis (its local, model-conditional posterior);
 the team exchanges only the collapsed Gaussian and the model probabilities. One step:
 
-1. fusion feedback (ARCHITECTURE step 3, the Gaussian reset): the agent's sets are mapped by
+1. fusion feedback (docs/architecture.md "One planning step", 3: the Gaussian reset): the agent's sets are mapped by
    the affine x ↦ μ_f + A (x − μ_l), A = L_f L_l⁻¹ (Cholesky factors), so the mixture's mean
    and covariance become the fused (μ_f, P_f) while the differences between the models
    (a landing branch's lower speed, say) are kept (`reset_sets`); without sets (first step,
@@ -49,7 +49,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from companion.core.estimation.particle_filter import (
-    FilterResult, Reseed, eap, mixture_update, predict, sample_gaussian, systematic_resample,
+    Covered, FilterResult, Reseed, eap, mixture_update, predict, sample_gaussian, systematic_resample,
 )
 from companion.core.estimation.prediction import predict_trajectory
 from companion.core.models import PointMassModel
@@ -191,7 +191,7 @@ class IMMResult(FilterResult):
 
 @dataclass
 class IMMFilter:
-    """The Gaussian-reset particle filter (ARCHITECTURE step 3) over a Markov-switched set of hypotheses.
+    """The Gaussian-reset particle filter (docs/architecture.md "One planning step", 3) over a Markov-switched set of hypotheses.
 
     `n_particles` are predicted per hypothesis from the same prior draws; `reseed` (on by
     default) re-seeds from a detection that no hypothesis explains.
@@ -231,10 +231,12 @@ class IMMFilter:
 
     def step(
         self, prior: Belief, controls: Array, measurement: Array | None, agent_pos: Array, rng: np.random.Generator,
+        Sigma: Array | None = None, covered: Covered | None = None,
     ) -> IMMResult:
         """One filter step: switch (c = pᵀΠ), predict per hypothesis, weigh, collapse (eq. EAP), resample.
 
         `controls` (M, 3): each hypothesis' input u_t (P1's first control for p1, zeros for the others).
+        `Sigma`, `covered`: a field radar's return noise and scanned volume (`particle_filter.log_likelihood`).
         """
         M = len(self.hypotheses)
         p = check_probabilities(prior.model_probabilities, M)
@@ -250,7 +252,7 @@ class IMMFilter:
             mixed.append(pool[systematic_resample(w / w.sum(), rng, self.n_particles)])
         predicted = [predict(x, h.model, h.control(x, u[m]), h.Q, rng)
                      for m, (h, x) in enumerate(zip(self.hypotheses, mixed))]
-        return self._finish(predicted, c, measurement, agent_pos, rng)
+        return self._finish(predicted, c, measurement, agent_pos, rng, Sigma, covered)
 
     def _prior_sets(self, prior: Belief, p: Array, rng: np.random.Generator) -> list[Array]:
         M = len(self.hypotheses)
@@ -261,16 +263,18 @@ class IMMFilter:
 
     def initial_update(
         self, prior: Belief, measurement: Array | None, agent_pos: Array, rng: np.random.Generator,
+        Sigma: Array | None = None, covered: Covered | None = None,
     ) -> IMMResult:
         """The update of the prior N(μ0, P0) at t = 0, with no transition (the prior is already of x_0)."""
         M = len(self.hypotheses)
         p = check_probabilities(prior.model_probabilities, M)
         x0 = sample_gaussian(prior.mean, prior.cov, self.n_particles, rng)
-        return self._finish([x0] * M, p, measurement, agent_pos, rng)
+        return self._finish([x0] * M, p, measurement, agent_pos, rng, Sigma, covered)
 
     def _finish(self, predicted: list[Array], c: Array, measurement: Array | None, agent_pos: Array,
-                rng: np.random.Generator) -> IMMResult:
-        up = mixture_update(predicted, c, measurement, agent_pos, self.radius, self.Sigma, rng, self.reseed)
+                rng: np.random.Generator, Sigma: Array | None = None, covered: Covered | None = None) -> IMMResult:
+        up = mixture_update(predicted, c, measurement, agent_pos, self.radius, self.Sigma if Sigma is None else Sigma,
+                            rng, self.reseed, covered)
         mean, cov = eap(up.particles, up.weights)
         ess = float(1.0 / np.sum(up.weights**2))
         resampled = up.particles[systematic_resample(up.weights, rng, self.n_particles)]
