@@ -158,7 +158,7 @@ def imm_filter(hypotheses: Sequence[MotionHypothesis], Sigma: Array, radius: flo
 
 
 def single_filter(tm: TargetModel, Sigma: Array, radius: float, n_particles: int, reseed: bool) -> GaussianResetFilter:
-    """The paper's filter (ARCHITECTURE step 3), with the re-seeding of a far return when `reseed`."""
+    """The paper's filter (docs/architecture.md, step 3), with the re-seeding of a far return when `reseed`."""
     return GaussianResetFilter(tm.model, tm.Q, np.asarray(Sigma, float), radius, n_particles,
                                Reseed() if reseed else None)
 
