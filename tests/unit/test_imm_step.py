@@ -1,6 +1,8 @@
 """The IMM in the step machine (`[estimation] motion_models`, docs/tracking.md): configuration, wire, fusion."""
 from __future__ import annotations
 
+import pickle
+
 import numpy as np
 import pytest
 
@@ -83,6 +85,8 @@ def test_the_prediction_is_the_mixture_and_p1_is_solved_toward_each_candidate():
     req = solve.request
     assert isinstance(req, pipeline.P1GoalsRequest) and len(req.goals) == 3
     answer = pipeline.solve(req)
+    again = pipeline.solve(pickle.loads(pickle.dumps(req)))  # what the companion's solver process gets
+    assert np.array_equal(again[0], answer[0])
     assert answer[0].shape == (3, m.ps.horizon, 3) and answer[1] == ("p1",) * 3
     fused, probabilities = m.fused, m.model_probabilities
     out = m.handle(Solved(solve.request_id, 0.1, answer))
