@@ -247,7 +247,7 @@ class MissionIn(Strict):
             v_max_m_s=self.agent_vehicle.v_max_m_s, geofence_min_enu_m=tuple(self.area.min),  # type: ignore[arg-type]
             geofence_max_enu_m=tuple(self.area.max), min_altitude_m=s.min_altitude_m,  # type: ignore[arg-type]
             keepouts=keepouts_from_obstacles([(o.min, o.max) for o in self.obstacles], s.obstacle_keepout_m),
-            lookahead_s=s.lookahead_s, fence_margin_m=s.fence_margin_m,
+            lookahead_s=s.lookahead_s, fence_margin_m=s.fence_margin_m, min_separation_m=self.planner.min_separation_m,
         )
 
     def safety_timeouts(self) -> SafetyTimeouts:
@@ -293,6 +293,26 @@ class ZenohIn(Strict):
     connect: list[Annotated[str, Field(max_length=200)]] = []  # every other drone's listen endpoint
     #: the team's certificates (`trackjam certs`): TLS-only, mTLS, ACL; this agent presents agent-<id>
     tls_dir: str | None = None
+
+
+class TrackerIn(Strict):
+    """`[tracker]`: the plan tracker (docs/tracker.md); off (the default), the stream holds the plan's next velocity."""
+
+    enabled: bool = D.TRACKER_ENABLED  # false: stream the plan's next velocity v_{t+1} for the whole step
+    feedforward: bool = D.TRACKER_FEEDFORWARD  # velocity + acceleration to the autopilot; false: velocity only
+    tau_px4_s: Annotated[float, Field(gt=0, le=5, allow_inf_nan=False)] = D.TRACKER_TAU_PX4_S  # PX4's velocity-loop time constant
+    tau_ardupilot_s: Annotated[float, Field(gt=0, le=5, allow_inf_nan=False)] = D.TRACKER_TAU_ARDUPILOT_S  # ArduCopter's
+    a_max_px4_m_s2: Annotated[float, Field(gt=0, le=100, allow_inf_nan=False)] = D.TRACKER_A_MAX_PX4_M_S2  # PX4's acceleration limit
+    a_max_ardupilot_m_s2: Annotated[float, Field(gt=0, le=100, allow_inf_nan=False)] = D.TRACKER_A_MAX_ARDUPILOT_M_S2  # ArduCopter's
+    #: weight of the planned velocities against the planned positions (MPC cost per stage; positions at the step
+    #: boundaries weigh 300, between them 0.1)
+    velocity_weight: Annotated[float, Field(ge=0, le=1e4, allow_inf_nan=False)] = D.TRACKER_VELOCITY_WEIGHT
+    budget_s: Annotated[float, Field(gt=0, le=1, allow_inf_nan=False)] = D.TRACKER_BUDGET_S  # wall time per solve; over it: hold v_{t+1}
+
+    def loop(self, flavour: str) -> tuple[float, float]:
+        """(τ s, a_max m/s²) of this flavour's velocity loop."""
+        return (self.tau_ardupilot_s, self.a_max_ardupilot_m_s2) if flavour == "ardupilot" else \
+            (self.tau_px4_s, self.a_max_px4_m_s2)
 
 
 class FieldRadarIn(Strict):
@@ -346,6 +366,7 @@ class AgentConfigIn(Strict):
     fuse_window_s: Annotated[float, Field(gt=0, le=10, allow_inf_nan=False)] = 0.3  # real time: peers' estimates are awaited this long after the step starts
     autostart: bool = True  # engage without waiting for an operator command
     seed: Annotated[int, Field(ge=0)] = 0  # this drone's particle filter
+    tracker: TrackerIn = TrackerIn()  # flying the plan between the steps
 
     @field_validator("mavlink_url")
     @classmethod

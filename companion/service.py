@@ -40,6 +40,16 @@ log = logging.getLogger(__name__)
 #: niceness added to the solver worker: planning yields the CPU to the setpoint stream and the peer I/O
 #: (the OS scheduler weighs nice 0 about 10x nice 10), so a solve may take its whole budget on a busy computer
 SOLVER_NICE = 10
+#: how long a starting companion looks for a live holder of its agent id before declaring its own token (s):
+#: at most CLAIM_WINDOW_S, and CLAIM_SETTLE_S after its first link (gossip links it to the rest of the team)
+CLAIM_WINDOW_S = 1.5
+CLAIM_SETTLE_S = 0.5
+#: exit code of a companion that refuses to run because its agent id is live elsewhere (`trackjam companion`)
+EXIT_DUPLICATE_ID = 3
+
+
+class DuplicateAgentId(RuntimeError):
+    """Another session already holds this agent's liveliness token: one agent id, one drone (issue 16.3)."""
 
 
 class Companion:
@@ -77,6 +87,8 @@ class Companion:
         #: meanwhile, so the team engages before the mission starts): the newest held tick, then, runs
         self._ready = False
         self._held_tick: tuple[int, float] | None = None
+        self._own_key_samples = 0  # samples under our agent key from another session (a duplicate id)
+        self.log_write_errors = 0  # failed log writes (disk full...): counted, reported once, never fatal
 
     # ------------------------------------------------------------------ setup
     def _open(self, loop: asyncio.AbstractEventLoop) -> None:
@@ -84,12 +96,6 @@ class Companion:
 
         from companion.zenoh_io import open_session, to_loop
 
-        key = load_signing_key(self.cfg.signing_key_file) if self.cfg.signing_key_file else None
-        self.link = AutopilotLink(self.cfg.autopilot_url, self.origin, self.clock.now,
-                                  system_id=self.cfg.system_id or self.id, flavour=self.cfg.flavour, signing_key=key)
-        if self.cfg.radar_source != "sim":  # a field radar's scans need the vehicle's pose at their time
-            self.link.on_pose = lambda pose: self._feed(PoseSample(pose, self.wait_clock.now()))
-        self.link.start(loop)
         z = self.cfg.zenoh
         self._session = s = open_session(z.listen, z.connect, tls_dir=z.tls_dir, tls_name=f"agent-{self.id}",
                                          mission=self.m)
@@ -98,9 +104,22 @@ class Companion:
                         ("status", K.status(self.m, self.id)), ("event", K.event(self.m, self.id)),
                         ("step_done", K.step_done(self.m, self.id))):
             self._pubs[name] = s.declare_publisher(k)
+        self._claim_agent_id(s)  # before the autopilot link: a duplicate never talks to the vehicle
+        key = load_signing_key(self.cfg.signing_key_file) if self.cfg.signing_key_file else None
+        self.link = AutopilotLink(self.cfg.autopilot_url, self.origin, self.clock.now,
+                                  system_id=self.cfg.system_id or self.id, flavour=self.cfg.flavour, signing_key=key)
+        if self.cfg.radar_source != "sim":  # a field radar's scans need the vehicle's pose at their time
+            self.link.on_pose = lambda pose: self._feed(PoseSample(pose, self.wait_clock.now()))
+        self.link.start(loop)
         self._handles.append(s.liveliness().declare_token(K.alive(self.m, self.id)))
+        # what only this companion publishes, from another session: a second node with our id (issue 16.3);
+        # not `agent/<id>/radar_scan`, which a radar driver on this drone publishes from its own session
+        for own in (K.estimate(self.m, self.id), K.plan(self.m, self.id), K.status(self.m, self.id),
+                    K.event(self.m, self.id)):
+            self._handles.append(s.declare_subscriber(own, to_loop(loop, self._on_own_key),
+                                                      allowed_origin=zenoh.Locality.REMOTE))
         # peers' data only from other sessions: a sample under our own id is then a spoof, and counted
-        for topic in ("estimate", "plan"):
+        for topic in ("estimate", "plan", "status"):  # status: the peers' positions for the safety supervisor
             self._handles.append(s.declare_subscriber(K.agent_all(self.m, topic), to_loop(loop, self._on_sample),
                                                       allowed_origin=zenoh.Locality.REMOTE))
         self._handles.append(s.declare_subscriber(K.sim_clock(self.m), to_loop(loop, self._on_sample)))
@@ -117,14 +136,55 @@ class Companion:
         log_dir.mkdir(parents=True, exist_ok=True)
         self._log_file = (log_dir / f"agent{self.id}.jsonl").open("a", encoding="utf-8")
 
+    # ------------------------------------------------------------------ identity (one agent id, one drone)
+    def _claim_agent_id(self, s: Any) -> None:
+        """Refuse to run if another session holds `alive/<id>`: ask the team (liveliness query) before declaring
+        ours. Links come up after open, so the query is repeated for CLAIM_SETTLE_S after the first link (within
+        CLAIM_WINDOW_S); the refusal is published as an event under our key, which the holder sees as a second
+        session (`_on_own_key`)."""
+        key = schema.keys.alive(self.m, self.id)
+        zid = str(s.info.zid())
+        deadline = time.monotonic() + CLAIM_WINDOW_S
+        while time.monotonic() < deadline:
+            if list(s.info.peers_zid()):
+                deadline = min(deadline, time.monotonic() + CLAIM_SETTLE_S)
+                holders = [r.ok for r in s.liveliness().get(key, timeout=0.3) if r.ok is not None]
+                if holders:
+                    reason = (f"agent id {self.id} is already live (liveliness token {key} held by another session); "
+                              f"this session {zid} refuses to run")
+                    self._event("error", f"duplicate agent id: {reason}", "critical")
+                    raise DuplicateAgentId(reason)
+            time.sleep(0.1)
+
+    def _on_own_key(self, key: str, data: bytes, is_put: bool) -> None:
+        """A sample under our own agent key from another session: a second node claims our id. One event per
+        ten such samples at most (the first at once); the machine still drops its estimates and plans as spoofed."""
+        self._own_key_samples += 1
+        if self._own_key_samples % 10 != 1:
+            return
+        said = ""
+        try:
+            msg = schema.decode_from(key, data)
+            if isinstance(msg, schema.Event):
+                said = f" (it says: {msg.text[:300]})"
+        except schema.SchemaError:
+            pass
+        self._event("error", f"duplicate agent id: another session publishes under agent {self.id} ({key}, "
+                             f"{self._own_key_samples} samples){said}", "critical")
+
     def close(self) -> None:
         from companion.zenoh_io import close_session
 
         close_session(self._session, self._handles)
         self._session = None
-        for r in (self.link, self._worker, self._log_file):
+        for r in (self.link, self._worker):
             if r is not None:
                 r.close()
+        if self._log_file is not None:
+            try:
+                self._log_file.close()
+            except OSError as exc:  # the last buffered records could not be written either (already counted)
+                log.warning("closing the step log: %s", exc)
 
     # ------------------------------------------------------------------ into the machine
     def _feed(self, inp: StepInput) -> None:
@@ -160,6 +220,8 @@ class Companion:
             self._on_scan(msg)
         elif isinstance(msg, STEP_MESSAGES):
             self._feed(Received(msg, self.wait_clock.now(), key))
+        elif isinstance(msg, schema.Status) and (why := self.machine.observe_status(msg)) is not None:
+            self._drop(why, key)
 
     def _on_scan(self, scan: schema.RadarScan) -> None:
         self._feed(FieldScan(scan, self.wait_clock.now()))
@@ -217,6 +279,7 @@ class Companion:
             elif isinstance(a, Adopt):
                 # the new plan's setpoint goes out before step_done lets a lock-step bridge advance
                 if self.flight is not None:
+                    self.flight.adopt(a)
                     self.flight.tick()
             elif isinstance(a, StepDone):
                 self._step_done(a)
@@ -287,9 +350,18 @@ class Companion:
                                         category=category, severity=severity, text=text[:1000]))  # type: ignore[arg-type]
 
     def _jlog(self, record: dict[str, Any]) -> None:
-        if self._log_file is not None:
+        """Append one step record. A failed write (disk full, I/O error) never stops the flight (issue 16.6):
+        it is counted (Status.log_write_errors) and reported once as an event; later records are tried again."""
+        if self._log_file is None:
+            return
+        try:
             self._log_file.write(json.dumps(record) + "\n")
             self._log_file.flush()
+        except OSError as exc:
+            self.log_write_errors += 1
+            if self.log_write_errors == 1:
+                self._event("error", f"log write failed ({exc.strerror or exc}): step records are being lost, "
+                                     f"flight continues", "warning")
 
     # ------------------------------------------------------------------ loops
     async def tick_loop(self) -> None:
@@ -304,7 +376,7 @@ class Companion:
     async def setpoint_loop(self) -> None:
         assert self.link is not None
         self.flight = Flight(self.link, self.machine, self.clock.now, self.mission.safety.takeoff_altitude_m,
-                             self._event)
+                             self._event, self.cfg.tracker, self.mission.dt_s, self.sim_clock and self.cfg.lockstep)
         period = 1.0 / self.cfg.setpoint_rate_hz
         next_t = time.monotonic()
         if self.cfg.autostart:
@@ -343,14 +415,14 @@ class Companion:
                 battery_fraction=st.battery_fraction, last_step=m.last_step,
                 last_step_duration_s=self.last_step_duration, safety_state=m.safety.reason[:40],
                 zenoh_rejected=sum(self.dropped.values()) + sum(m.dropped.values()),
-                mavlink_rejected=sum(self.link.rejected.values())))
+                mavlink_rejected=sum(self.link.rejected.values()), log_write_errors=self.log_write_errors))
             await asyncio.sleep(1.0 / self.cfg.status_rate_hz)
 
     async def run(self) -> None:
         loop = asyncio.get_running_loop()
-        self._open(loop)
         radar_link = None
         try:
+            self._open(loop)
             if self.cfg.radar_source == "sapient":
                 from companion.sensing.sapient_server import SapientServer
 

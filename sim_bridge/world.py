@@ -6,7 +6,9 @@ the true state, toward its goal or the one its behaviour gives (`sim_bridge.targ
 When P1 returns no usable plan the target coasts (u = 0) and the world says so. With
 ``failsafe_jammed_s`` = K > 0 the target lands after K consecutive jammed seconds (some
 agent within R of it), as the in-process runner lands it (`target_behaviour.landing_control`:
-braking and descending within its force bound, process noise kept) and stays on the floor.
+braking and descending within its force bound, process noise kept) and stays on the floor
+(`area_lo`'s z, else 0). P1 keeps the target's plan inside the area box (`area_lo`/`area_hi`,
+z: ground and ceiling), as the agents' P3 keeps theirs.
 
 Radar per agent (eq. measurement_model, sensing_model): y = h(x, s) + v, v ~ N(0, Σ)
 when ‖x − s‖ ≤ R, else an explicit not-detected. Jamming and interference are
@@ -47,7 +49,8 @@ class TargetSpec:
     solver: str = D.BACKEND  # "bnb": exact structured P1 (companion.core.planning.p1_structured); or "scip"
     planner: str = "p1"  # or "none": u = 0
     mip_gap: float = D.TARGET_MIP_GAP  # exact
-    floor_z_m: float = 0.0  # where a landing target comes to rest (the area's floor)
+    area_lo: Array | None = None  # the area box of every planned position (ENU m); None: unbounded
+    area_hi: Array | None = None
 
 
 @dataclass(frozen=True)
@@ -99,7 +102,8 @@ class Target:
         if self.landed:
             u = target_behaviour.landing_control(s.model, self.state, s.u_max)
             w = self._rng.multivariate_normal(np.zeros(6), s.Q)
-            self.state = target_behaviour.on_ground(self.state, s.model.step(self.state, u) + w, s.floor_z_m)
+            self.state = target_behaviour.on_ground(self.state, s.model.step(self.state, u) + w,
+                                                     0.0 if s.area_lo is None else float(s.area_lo[2]))
             return
         w = self._rng.multivariate_normal(np.zeros(6), s.Q)
         self.state = s.model.step(self.state, control) + w
@@ -114,7 +118,8 @@ def plan_control(spec: TargetSpec, state: Array, goal: Array | None = None) -> t
         return np.zeros(3), ""
     g = np.asarray(s.goal if goal is None else goal, float)
     result = solve_p1(P1Problem(s.model, s.horizon, s.v_max, s.u_max, s.smoothing, np.asarray(state, float),
-                                g, s.obstacles), backend=s.solver, mip_gap=s.mip_gap)
+                                g, s.obstacles, area_lo=s.area_lo, area_hi=s.area_hi),
+                        backend=s.solver, mip_gap=s.mip_gap)
     if not result.usable or result.controls is None:
         return np.zeros(3), f"{result.status}: {result.message}"
     return np.asarray(result.controls[0], dtype=float), ""

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from companion.mission import AgentConfigIn, FieldRadarIn, ZenohIn
+from companion.mission import AgentConfigIn, FieldRadarIn, TrackerIn, ZenohIn
 from companion.strict import ConfigError
 from sim_bridge.scenario import ScenarioIn, SitlIn, load_scenario
 from sim_bridge.sitl.netns import NetnsLayout
@@ -89,13 +89,14 @@ def dump_model(model: Any) -> str:
 
 
 def _field_radar(sitl: SitlIn, aid: int, host: str) -> dict[str, Any]:
-    """The agent config's radar keys: the field path listens for its emulated SAPIENT radar node."""
-    if sitl.radar_path != "sapient":
-        return {}
+    """The agent config's radar keys: its radar link on this agent's host (the many-hosts layout has no
+    loopback between parts); with the field path it listens there for its emulated SAPIENT radar node."""
     f = sitl.field_radar
-    return {"radar_source": "sapient", "radar": FieldRadarIn(
-        listen=f"{host}:{sitl.radar_port_base + aid}", node_id=f"sitl-radar-{aid}",
-        lever_arm_frd_m=list(f.lever_arm_frd_m), mounting_rpy_rad=list(f.mounting_rpy_rad))}
+    radar = FieldRadarIn(listen=f"{host}:{sitl.radar_port_base + aid}", node_id=f"sitl-radar-{aid}",
+                         lever_arm_frd_m=list(f.lever_arm_frd_m), mounting_rpy_rad=list(f.mounting_rpy_rad))
+    if sitl.radar_path != "sapient":
+        return {"radar": radar}
+    return {"radar_source": "sapient", "radar": radar}
 
 
 def load(scenario_path: str | Path) -> ScenarioIn:
@@ -184,7 +185,7 @@ def prepare(scenario_path: str | Path, out_dir: str | Path, realtime: bool = Fal
             agent_id=a.id, mission_file=str(bridge_file.resolve()),
             mavlink_url=f"udpin:{agent_host(a.id)}:{sitl.mavlink_port_base + a.id - 1}", flavour=a.flavour,
             system_id=a.sysid, clock="sim", lockstep=not realtime, log_dir=str((out / "logs").resolve()),
-            per_solve_budget_s=sitl.per_solve_budget_s, seed=sc.seed,
+            per_solve_budget_s=sitl.per_solve_budget_s, seed=sc.seed, tracker=TrackerIn(enabled=sitl.tracker),
             signing_key_file=sitl.signing_key_file or None, insecure=sitl.insecure,
             zenoh=ZenohIn(listen=[f"{proto}/{agent_host(a.id)}:{zb + a.id}"], connect=[bridge_ep],
                           tls_dir=sitl.tls_dir or None),

@@ -125,4 +125,4 @@ def test_the_bridge_flies_the_behaviour_and_lands_like_the_runner():
     target.state = np.array([150.0, 150.0, 6.0, 13.0, 0.0, 0.0])
     for _ in range(fs.failsafe_jammed_s.__int__() + 8):
         target.advance(np.zeros(3), jammed=True)
-    assert target.landed and target.state[2] == fs.floor_z_m and np.all(target.state[3:6] == 0.0)
+    assert target.landed and target.state[2] == fs.area_lo[2] and np.all(target.state[3:6] == 0.0)
