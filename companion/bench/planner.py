@@ -76,22 +76,31 @@ class _Side:
     def __init__(self) -> None:
         self.times: list[float] = []
         self.objectives: list[float | None] = []
+        self.nodes: list[int] = []
         self.not_optimal = 0
         self.over_licence = 0
 
-    def add(self, status: str, objective: float | None, time_s: float, message: str) -> None:
+    def add(self, status: str, objective: float | None, time_s: float, message: str, nodes: int | None = None) -> None:
         if status == "error" and _over_licence(message):
             self.over_licence += 1
             self.objectives.append(None)
             return
         self.times.append(time_s)
+        if nodes is not None:
+            self.nodes.append(int(nodes))
         self.objectives.append(objective if status == "optimal" else None)
         if status != "optimal":
             self.not_optimal += 1
             log.warning("solve status %s: %s", status, message)
 
     def summary(self) -> dict[str, Any]:
-        return {"ms": _stats_ms(self.times), "not_optimal": self.not_optimal, "over_licence": self.over_licence}
+        out: dict[str, Any] = {"ms": _stats_ms(self.times), "not_optimal": self.not_optimal,
+                               "over_licence": self.over_licence}
+        if self.nodes:
+            a = np.asarray(self.nodes)
+            out["nodes"] = {"median": float(np.median(a)), "mean": float(a.mean()), "max": int(a.max()),
+                            "total": int(a.sum()), "per_instance": self.nodes}
+        return out
 
 
 def _compare(primary: _Side, baseline: _Side) -> dict[str, Any]:
@@ -100,10 +109,14 @@ def _compare(primary: _Side, baseline: _Side) -> dict[str, Any]:
     pairs = [(a, b) for a, b, oa, ob in zip(primary.times, baseline.times, primary.objectives, baseline.objectives)
              if oa is not None and ob is not None] if len(primary.times) == len(baseline.times) else []
     pm, bm = primary.summary()["ms"], baseline.summary()["ms"]
+    ratios = [a / b for a, b in pairs if b > 0]
     return {
         "compared": len(diffs),
         "max_rel_objective_diff": max(diffs) if diffs else None,
         "median_ratio": (pm["median"] / bm["median"]) if pm and bm and bm["median"] > 0 else None,
+        # the figure: median over instances of (backend time / baseline time) on the same instance
+        "paired_median_ratio": float(np.median(ratios)) if ratios else None,
+        "p99_ratio": (pm["p99"] / bm["p99"]) if pm and bm and bm["p99"] > 0 else None,
         "paired_instances": len(pairs),
     }
 
@@ -118,7 +131,8 @@ def run_config(cfg: Config, trials: int, rng: np.random.Generator, backend: str,
         scenario: Scenario = make_scenario(rng, cfg.n_agents, cfg.horizon, cfg.family, cfg.n_obstacles, weights)
         round_ = sequential_round(scenario, lambda p: solve_p3(p, backend=backend, time_limit=time_limit))
         for problem, result in round_:
-            sides["p3"].add(result.status, result.objective, result.solve_time_s, result.message)
+            sides["p3"].add(result.status, result.objective, result.solve_time_s, result.message,
+                            result.extra.get("nodes"))
             if baseline:
                 r = solve_p3(problem, backend=baseline, time_limit=time_limit)
                 sides["p3_base"].add(r.status, r.objective, r.solve_time_s, r.message)
@@ -162,15 +176,15 @@ def format_table(rows: list[dict[str, Any]], backend: str, baseline: str | None)
                 entries.append((baseline, row[f"{prob}_baseline"], row[f"{prob}_compare"]))
             for name, side, cmp in entries:
                 ms = side["ms"] or {}
-                ratio = _fmt(cmp["median_ratio"], ".2f") if cmp else ""
+                ratio = _fmt(cmp.get("paired_median_ratio"), ".2f") if cmp else ""
                 maxrel = _fmt(cmp["max_rel_objective_diff"], ".1e") if cmp else ""
                 lines.append(
                     f"{row['name']:34s} {prob:4s} {name:8s} {ms.get('n', 0):4d} {_fmt(ms.get('mean')):>8s} "
                     f"{_fmt(ms.get('median')):>8s} {_fmt(ms.get('p95')):>8s} {_fmt(ms.get('p99')):>8s} "
                     f"{_fmt(ms.get('max')):>8s} {side['not_optimal']:6d} {side['over_licence']:7d} {ratio:>6s} {maxrel:>8s}"
                 )
-    lines.append("times in ms per solve (build + solve + verify); ratio = backend median / baseline median "
-                 "(on the baseline row); maxrel = max |Δobjective| / max(1, |baseline objective|) over instances "
+    lines.append("times in ms per solve (build + solve + verify); ratio = median over instances of "
+                 "backend time / baseline time (on the baseline row); maxrel = max |Δobjective| / max(1, |baseline objective|) over instances "
                  "both solved to optimality; overlic = baseline refused (licence size limit)")
     return "\n".join(lines)
 

@@ -4,7 +4,8 @@ Enumerates every combination of per-step discrete choices (detection in/out;
 per peer: inside-and-penalised or outside through face l; per peer and step,
 hard separation: outside the keep-out polytope of inradius d_min through face l;
 per obstacle, inflated, and segment: both ends outside through face l), solves
-the convex QP of each with Clarabel on the condensed problem (controls only),
+the convex QP of each with Clarabel on the condensed problem (controls only, with the
+tie-break ε‖U‖² of the objective),
 with the area box as rows, and returns the best objective. Geometry is rebuilt
 here from the problem's fields (corners, radii), not read from the planner.
 
@@ -130,7 +131,7 @@ def brute_force_objective(problem: P3Problem) -> float | None:
                 base_rows += [Gp[r], -Gp[r]]
                 base_ub += [hi_a[r] - p0[r], -(lo_a[r] - p0[r])]
     pT, GT = Pk(T - 1)
-    Hq = 2.0 * w.w3 * GT.T @ GT
+    Hq = 2.0 * w.w3 * GT.T @ GT + 2.0 * problem.tie_break * np.eye(n)  # + the tie-break ε‖U‖²
     c = 2.0 * w.w3 * GT.T @ (pT - problem.goal)
     const = w.w3 * float((pT - problem.goal) @ (pT - problem.goal))
     best: float | None = None

@@ -13,6 +13,13 @@ Binaries at τ = T−1 carry no cost in eq. mi, so they are left out; binaries
 whose polytope is out of reach of the agent at that step are fixed (see
 `disjunctions`). Neither changes the optimum.
 
+Ties: P3 has many exactly tied optima (the same detections, interference and terminal point reached by
+different paths), and solvers break them differently. Every form adds the tie-break ε‖U‖²
+(`TIE_BREAK`, ε = 1e-6 per N², on the controls): strictly convex, so for a given choice of options the
+plan is unique, and among tied choices the least control effort wins — the same plan from `bnb`, SCIP
+and Gurobi. It is part of the reported objective; it moves the P3 optimum by at most
+ε · 3T · u_max² (0.019 at T = 10, u_max = 25 N).
+
 Two generic forms of the same problem: the big-M MIQP (`build_p3`, for SCIP and Gurobi)
 and the disjunctive QP in the controls (`p3_disjunctive`, for the structured `bnb`), whose
 choices are the same conditions: detection at τ ≤ T−2 "in" (cost −w1, the 12 rows
@@ -45,6 +52,9 @@ from companion.core.planning.result import PlanResult
 from companion.core.planning.trajectory import TrajectoryVars, add_trajectory
 
 Array = NDArray[np.float64]
+
+#: ε of the tie-break ε‖U‖² (see the module docstring); tests set it on the problem to 0 to see ties
+TIE_BREAK = 1e-6
 
 
 @dataclass(frozen=True)
@@ -88,12 +98,16 @@ class P3Problem:
     obstacle_segments: bool = True
     #: every hard constraint loosened by this (m): the recovery plan's second stage
     relax_m: float = 0.0
+    #: ε of the tie-break ε‖U‖² (per N²; 0: the paper's objective, with its tied optima)
+    tie_break: float = TIE_BREAK
 
     def __post_init__(self) -> None:
         _check_hard_fields(self)
         T = self.horizon
         if T < 1:
             raise ValueError(f"horizon must be >= 1, got {T}")
+        if not (np.isfinite(self.tie_break) and self.tie_break >= 0):
+            raise ValueError(f"tie_break must be finite and non-negative, got {self.tie_break}")
         for k in ("v_max", "u_max", "radius", "margin"):
             v = getattr(self, k)
             if not (np.isfinite(v) and v > 0):
@@ -155,6 +169,7 @@ class P3Problem:
         margin/2); the objective is what the plan and its claims score (eq. mi)."""
         peers = {pid: np.asarray(p, float) for pid, p in self.peer_plans.items()}
         score = self.weights.w3 * float(np.sum((positions[-1] - self.goal) ** 2)) + \
+            self.tie_break * float(np.sum(np.asarray(controls, float) ** 2)) + \
             float(sum(c for c in claims.values() if np.isfinite(c)))
         return (hard.check(self.hard(), positions, self.margin)
                 + verify.check_claims(positions, claims, self.margin, detection=self.detection_polytope(),
@@ -211,6 +226,8 @@ def build_p3(problem: P3Problem) -> tuple[MIQP, P3Layout]:
     hard.add_to_miqp(b, traj, problem.hard(), problem.margin)
     if w.w3 > 0:
         b.add_squared_distance_cost(traj.states[T - 1, 0:3], problem.goal, w.w3)
+    if problem.tie_break > 0:
+        b.add_squared_distance_cost(traj.controls.reshape(-1), np.zeros(3 * T), problem.tie_break)
     return b.build(), P3Layout(traj, detection, interference)
 
 
@@ -243,6 +260,8 @@ def p3_disjunctive(problem: P3Problem, prune: bool = True) -> DisjunctiveQP:
         H = 2.0 * w.w3 * GT.T @ GT
         f = 2.0 * w.w3 * GT.T @ d0
         r = w.w3 * float(d0 @ d0)
+    if problem.tie_break > 0:
+        H = H + 2.0 * problem.tie_break * np.eye(n)
     A0, lo0, hi0 = speed_rows(c, V, problem.v_max)
     empty = (np.zeros((0, n)), np.zeros(0))
     disj: list[Disjunction] = []
