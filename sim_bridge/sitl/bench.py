@@ -70,30 +70,39 @@ def run_companion_bench(args: argparse.Namespace) -> int:
         run_sitl(sc, run, progress_stream=None, timeout_s=900)
         per_step: dict[int, list[dict]] = {}
         gaps_max, gaps_all = [], []
+        statuses: list[str] = []
+        cpu: list[float] = []
         for i in range(1, n + 1):
             for line in (run / "logs" / f"agent{i}.jsonl").read_text().splitlines():
                 rec = json.loads(line)
                 if "solve_s" not in rec:
                     continue  # warm-up steps
                 per_step.setdefault(rec["step"], []).append(rec)
+                statuses.append(str(rec.get("status", "")))
+                if "process_cpu_s" in rec:
+                    cpu.append(float(rec["process_cpu_s"]))
                 if "setpoint_gap_p50_s" in rec:
                     gaps_max.append(rec["setpoint_gap_max_s"])
                     gaps_all.extend(1e-3 * np.asarray(rec.get("setpoint_gaps_ms", []), float))
         rounds = np.array([_round_s(recs) for recs in per_step.values() if len(recs) == n])
         parts = {key: np.array([r[key] for recs in per_step.values() for r in recs])
                  for key in ("estimate_s", "fuse_wait_s", "predict_s", "plan_wait_s", "solve_s")}
-        rows.append((n, len(rounds), rounds, parts, np.array(gaps_all), np.array(gaps_max)))
+        rows.append((n, len(rounds), rounds, parts, np.array(gaps_all), np.array(gaps_max), statuses, np.array(cpu)))
     qp = "mission default" if args.qp_limit is None else args.qp_limit
     print(f"companion bench: lock-step SITL, T = {args.horizon}, backend {args.backend}, qp_limit {qp}, "
           f"{args.steps} steps (ms)")
     print(f"{'agents':>6} {'steps':>5} {'round p50':>9} {'round p99':>9} {'solve p50':>9} {'solve p99':>9} "
           f"{'predict p50':>11} {'fuse wait':>9} {'plan wait':>9} {'gap p50':>7} {'gap p99':>7} {'gap max':>7}")
-    for n, m, rounds, parts, gall, gmax in rows:
+    for n, m, rounds, parts, gall, gmax, statuses, cpu in rows:
         def pc(a: np.ndarray, q: float) -> str:
             return f"{1e3 * np.percentile(a, q):.1f}" if a.size else "-"
         print(f"{n:>6} {m:>5} {pc(rounds, 50):>9} {pc(rounds, 99):>9} {pc(parts['solve_s'], 50):>9} "
               f"{pc(parts['solve_s'], 99):>9} {pc(parts['predict_s'], 50):>11} {pc(parts['fuse_wait_s'], 50):>9} "
               f"{pc(parts['plan_wait_s'], 50):>9} {pc(gall, 50):>7} {pc(gall, 99):>7} "
               f"{(f'{1e3 * gmax.max():.1f}' if gmax.size else '-'):>7}")
+        counts = {k: statuses.count(k) for k in sorted(set(statuses))}
+        share = 100.0 * counts.get("optimal", 0) / max(len(statuses), 1)
+        print(f"{'':>6} solves {len(statuses)}: optimal {share:.1f} % {counts}; service CPU per step p50 "
+              f"{pc(cpu, 50)} ms, p99 {pc(cpu, 99)} ms")
     print(f"runs kept in {base}")
     return 0

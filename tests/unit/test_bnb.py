@@ -48,7 +48,7 @@ def test_bnb_matches_scip(seed: int, n: int, T: int, family: str, obstacles: int
         # The claimed objective is what the plan scores by the geometry (independent count).
         w = problem.weights
         score = w.w3 * np.sum((result.positions[-1] - problem.goal) ** 2) - w.w1 * result.detections[:-1].sum() \
-            + w.w2 * result.interference[:-1].sum()
+            + w.w2 * result.interference[:-1].sum() + problem.tie_break * np.sum(result.controls ** 2)
         assert abs(score - result.objective) < 1e-6 * max(1.0, abs(score))
 
 

@@ -17,9 +17,10 @@ best-first, so the first leaf popped is optimal; branching is on the violated
 disjunction with the largest cost (cost-free ones first), one child per option.
 
 The node QP (n variables, a few dozen rows) is solved by DAQP's dual
-active-set method; its Hessian may be only PSD (P3: terminal cost, rank 3),
-which DAQP handles with proximal-point iterations, converging to the exact QP
-optimum. Anytime: the best incumbent and the best open bound are kept; on
+active-set method, warm-started from its parent's active set (`dual_start`:
+a child's rows extend its parent's); its Hessian may be only PSD (P3 with
+tie_break 0: terminal cost, rank 3), which DAQP handles with proximal-point
+iterations, converging to the exact QP optimum. Anytime: the best incumbent and the best open bound are kept; on
 the time limit, or on a budget of node QPs (`qp_limit`: the same result on any
 machine and under any load, which a lock-step simulation needs to replay), the
 incumbent is returned with its gap (status "time_limit").
@@ -90,20 +91,27 @@ class _QP:
         self.u_ub, self.u_lb = np.minimum(dq.u_ub, _INF), np.maximum(dq.u_lb, -_INF)
         self.base = np.arange(m0, dtype=np.intp)
 
-    def solve(self, keys: tuple[tuple[int, int], ...]) -> tuple[Array, float] | None:
-        """The QP with the rows of the options `keys` added to the base rows."""
+    def solve(self, keys: tuple[tuple[int, int], ...], dual: Array | None = None) -> tuple[Array, float, Array] | None:
+        """The QP with the rows of the options `keys` added to the base rows: (U, value, multipliers).
+
+        `dual`: the multipliers of a QP whose rows are a prefix of these (the parent node's), a warm
+        start: DAQP starts from that active set, and a child adds a row or two to its parent's.
+        """
         dq = self.dq
         idx = np.concatenate([self.base] + [self.rows_of[k] for k in keys]) if keys else self.base
         A, hi, lo = self.R[idx], self.hi[idx], self.lo[idx]
         bu = np.concatenate([self.u_ub, hi])
         bl = np.concatenate([self.u_lb, lo])
         self.calls += 1
-        U, _, flag, _ = daqp.solve(dq.H, dq.f, A, bu, bl, np.zeros(bu.size, dtype=np.int32),
-                                   primal_tol=QP_PRIMAL_TOL, iter_limit=100000)
+        kw = {}
+        if dual is not None and dual.size <= bu.size:
+            kw["dual_start"] = np.concatenate([dual, np.zeros(bu.size - dual.size)])
+        U, _, flag, info = daqp.solve(dq.H, dq.f, A, bu, bl, np.zeros(bu.size, dtype=np.int32),
+                                      primal_tol=QP_PRIMAL_TOL, iter_limit=100000, **kw)
         if flag not in _OK_FLAGS or U is None:
             return None
         U = np.asarray(U)
-        return U, float(0.5 * U @ dq.H @ U + dq.f @ U + dq.r)
+        return U, float(0.5 * U @ dq.H @ U + dq.f @ U + dq.r), np.asarray(info["lam"], float)
 
 
 def _realised(d: Disjunction, U: Array) -> tuple[float, int]:
@@ -168,6 +176,7 @@ class _Node:
     U: Array
     qp_value: float
     evaluated: bool
+    dual: Array | None = None  # multipliers of the QP that gave U (the parent's until evaluated): a warm start
 
     def __lt__(self, other: "_Node") -> bool:  # heap order: (bound, key)
         return self.bound < other.bound or (self.bound == other.bound and self.key < other.key)
@@ -195,7 +204,7 @@ def _search(
         return BnbResult("infeasible", None, None, None, 1, qp.calls, "root QP infeasible")
     base0 = float(pricer.cheapest.sum())
     cheapest = pricer.cheapest.tolist()
-    heap: list[_Node] = [_Node(root[1] + base0, 0, {}, (), base0, root[0], root[1], True)]
+    heap: list[_Node] = [_Node(root[1] + base0, 0, {}, (), base0, root[0], root[1], True, root[2])]
     seq = 0
     best_val, best_U = (np.inf, None) if incumbent is None else (incumbent[0], incumbent[1])
     nodes = 0
@@ -232,10 +241,11 @@ def _search(
             fixed = dict(node.fixed)
             fixed[worst] = k
             if o.b.size == 0:
-                children.append(_Node(node.qp_value + base, -seq, fixed, node.rows, base, node.U, node.qp_value, True))
+                children.append(_Node(node.qp_value + base, -seq, fixed, node.rows, base, node.U, node.qp_value, True,
+                                      node.dual))
             else:
                 children.append(_Node(node.qp_value + base, -seq, fixed, node.rows + ((worst, k),), base,
-                                      node.U, node.qp_value, False))
+                                      node.U, node.qp_value, False, node.dual))
         return children
 
     def expand(node: _Node) -> tuple[float, list[_Node]]:
@@ -243,10 +253,10 @@ def _search(
         return value, ([] if worst < 0 else branch(node, worst, np.inf))
 
     def evaluate(node: _Node) -> bool:
-        sol = qp.solve(node.rows)
+        sol = qp.solve(node.rows, node.dual)
         if sol is None:
             return False
-        node.U, node.qp_value = sol
+        node.U, node.qp_value, node.dual = sol
         node.bound = sol[1] + node.base
         node.evaluated = True
         return True
