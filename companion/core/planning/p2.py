@@ -70,13 +70,13 @@ class P2Problem:
 
     def agent_problem(self, k: int, peer_plans: dict[int, Array] | None = None) -> P3Problem:
         """Agent k's P3 with the given peer plans (ids are k+1 based), as the paper writes it: no hard
-        separation, obstacles not inflated and checked at the steps (P2 is the paper's comparison)."""
+        separation, obstacles not inflated and checked at the steps, no tie-break (P2 is the paper's comparison)."""
         return P3Problem(
             model=self.model, horizon=self.horizon, v_max=self.v_max, u_max=self.u_max, radius=self.radius,
             weights=self.weights, agent_state=np.asarray(self.agent_states, float)[k], goal=self.goal,
             target_prediction=self.target_prediction, peer_plans=peer_plans or {}, obstacles=self.obstacles,
             margin=self.margin, interference_polytope=self.interference_polytope, min_separation_m=0.0,
-            obstacle_inflation_m=0.0, obstacle_segments=False,
+            obstacle_inflation_m=0.0, obstacle_segments=False, tie_break=0.0,
         )
 
 
