@@ -19,7 +19,7 @@ from __future__ import annotations
 import logging
 import stat
 from pathlib import Path
-from typing import Annotated, Literal
+from typing import TYPE_CHECKING, Annotated, Literal
 
 import numpy as np
 from pydantic import Field, field_validator, model_validator
@@ -36,6 +36,9 @@ from companion.safety import FaultAction, SafetyLimits, SafetyTimeouts, keepouts
 from companion.strict import (
     ConfigError, Finite, MissionName, NonNeg, PosVec3, PosVec6, Positive, Strict, Vec3, Vec6, load_toml, validate,
 )
+
+if TYPE_CHECKING:
+    from companion.sensing.transform import Mounting
 
 __all__ = ["ConfigError", "Strict", "MissionIn", "AgentConfigIn", "load_mission", "load_agent_config"]
 
@@ -218,7 +221,7 @@ class MissionIn(Strict):
             v_max_m_s=self.agent_vehicle.v_max_m_s, geofence_min_enu_m=tuple(self.area.min),  # type: ignore[arg-type]
             geofence_max_enu_m=tuple(self.area.max), min_altitude_m=s.min_altitude_m,  # type: ignore[arg-type]
             keepouts=keepouts_from_obstacles([(o.min, o.max) for o in self.obstacles], s.obstacle_keepout_m),
-            lookahead_s=s.lookahead_s, fence_margin_m=s.fence_margin_m,
+            lookahead_s=s.lookahead_s, fence_margin_m=s.fence_margin_m, min_separation_m=self.planner.min_separation_m,
         )
 
     def safety_timeouts(self) -> SafetyTimeouts:
@@ -266,6 +269,46 @@ class ZenohIn(Strict):
     tls_dir: str | None = None
 
 
+class TrackerIn(Strict):
+    """`[tracker]`: the plan tracker (docs/tracker.md); off (the default), the stream holds the plan's next velocity."""
+
+    enabled: bool = D.TRACKER_ENABLED  # false: stream the plan's next velocity v_{t+1} for the whole step
+    feedforward: bool = D.TRACKER_FEEDFORWARD  # velocity + acceleration to the autopilot; false: velocity only
+    tau_px4_s: Annotated[float, Field(gt=0, le=5, allow_inf_nan=False)] = D.TRACKER_TAU_PX4_S  # PX4's velocity-loop time constant
+    tau_ardupilot_s: Annotated[float, Field(gt=0, le=5, allow_inf_nan=False)] = D.TRACKER_TAU_ARDUPILOT_S  # ArduCopter's
+    a_max_px4_m_s2: Annotated[float, Field(gt=0, le=100, allow_inf_nan=False)] = D.TRACKER_A_MAX_PX4_M_S2  # PX4's acceleration limit
+    a_max_ardupilot_m_s2: Annotated[float, Field(gt=0, le=100, allow_inf_nan=False)] = D.TRACKER_A_MAX_ARDUPILOT_M_S2  # ArduCopter's
+    #: weight of the planned velocities against the planned positions (MPC cost per stage; positions at the step
+    #: boundaries weigh 300, between them 0.1)
+    velocity_weight: Annotated[float, Field(ge=0, le=1e4, allow_inf_nan=False)] = D.TRACKER_VELOCITY_WEIGHT
+    budget_s: Annotated[float, Field(gt=0, le=1, allow_inf_nan=False)] = D.TRACKER_BUDGET_S  # wall time per solve; over it: hold v_{t+1}
+
+    def loop(self, flavour: str) -> tuple[float, float]:
+        """(τ s, a_max m/s²) of this flavour's velocity loop."""
+        return (self.tau_ardupilot_s, self.a_max_ardupilot_m_s2) if flavour == "ardupilot" else \
+            (self.tau_px4_s, self.a_max_px4_m_s2)
+
+
+class FieldRadarIn(Strict):
+    """`[radar]` of an agent config: the radar this drone carries (docs/radar.md), with `radar_source` zenoh/sapient."""
+
+    #: SAPIENT (`radar_source = "sapient"`): the TCP address this companion listens on for its radar node
+    listen: Annotated[str, Field(pattern=r"^[A-Za-z0-9_.:-]+:[0-9]{1,5}$")] = "127.0.0.1:5601"
+    #: SAPIENT: the radar node's node_id (its UUID); messages from any other node are refused
+    node_id: Annotated[str, Field(min_length=1, max_length=64)] = "trackjam-radar"
+    lever_arm_frd_m: Vec3 = [0.0, 0.0, 0.0]  # the radar's position on the airframe (body FRD, m)
+    #: the radar's rotation relative to the body (roll, pitch, yaw; rad, ZYX): its boresight is its x axis
+    mounting_rpy_rad: Vec3 = [0.0, 0.0, 0.0]
+    #: a scan older than this at the step start is not used (then the step has no radar information)
+    max_age_s: Annotated[float, Field(gt=0, le=10, allow_inf_nan=False)] = D.RADAR_MAX_AGE_S
+
+    def mounting(self) -> "Mounting":
+        from companion.sensing.transform import Mounting
+
+        r, p, y = self.mounting_rpy_rad
+        return Mounting(tuple(self.lever_arm_frd_m), r, p, y)  # type: ignore[arg-type]
+
+
 class AgentConfigIn(Strict):
     """`config/agents/agentN.toml`: what differs per drone.
 
@@ -280,7 +323,10 @@ class AgentConfigIn(Strict):
     flavour: Literal["px4", "ardupilot", "auto"] = "auto"  # "auto": from the autopilot's heartbeat
     system_id: Annotated[int, Field(ge=1, le=255)] | None = None  # the autopilot's; default = agent_id
     zenoh: ZenohIn = ZenohIn()
-    radar_source: Literal["sim"] = "sim"  # the bridge's simulated radar (the only source so far)
+    #: "sim": the SITL bridge's world-frame radar (sim/radar/<id>); "zenoh": any radar driver publishing
+    #: agent/<id>/radar_scan; "sapient": a SAPIENT (BSI Flex 335) radar node over TCP at radar.listen
+    radar_source: Literal["sim", "zenoh", "sapient"] = "sim"
+    radar: FieldRadarIn = FieldRadarIn()
     clock: Literal["wall", "sim"] = "sim"  # "wall" in the field; "sim": the bridge's clock
     lockstep: bool = True  # with clock "sim": the bridge waits for our step_done (False: real-time SITL, deadlines)
     signing_key_file: str | None = None  # MAVLink 2 signing key (32 raw bytes or 64 hex digits), mode 0400/0600
@@ -294,6 +340,7 @@ class AgentConfigIn(Strict):
     fuse_window_s: Annotated[float, Field(gt=0, le=10, allow_inf_nan=False)] = 0.3  # real time: peers' estimates are awaited this long after the step starts
     autostart: bool = True  # engage without waiting for an operator command
     seed: Annotated[int, Field(ge=0)] = 0  # this drone's particle filter
+    tracker: TrackerIn = TrackerIn()  # flying the plan between the steps
 
     @field_validator("mavlink_url")
     @classmethod

@@ -192,6 +192,9 @@ class Vehicle:
     position_ned: Array = field(default_factory=lambda: np.zeros(3))
     velocity_ned: Array = field(default_factory=lambda: np.zeros(3))
     yaw_rad: float = 0.0
+    #: tilt of a multirotor that accelerates (thrust along a − g): what ATTITUDE reports and the field radar sees
+    roll_rad: float = 0.0
+    pitch_rad: float = 0.0
     armed: bool = False
     mode: Mode = Mode.HOLD
     landed: Landed = Landed.ON_GROUND
@@ -337,7 +340,12 @@ class Vehicle:
                  acceleration_ned: Array | None = None) -> Result:
         """SET_POSITION_TARGET_LOCAL_NED content, already checked finite and in frame by the endpoint.
 
-        Any of position, velocity and acceleration (feedforward), as both flavours take them.
+        Any of position, velocity and acceleration (feedforward), as both flavours take them. Outside the
+        airframe's limits the autopilots' own checks apply: velocity is clamped to the horizontal and vertical
+        maxima (PX4 MPC_XY_VEL_MAX / MPC_Z_VEL_MAX_UP / _DN in PositionControl, ArduCopter WPNAV_SPEED /
+        _UP / _DN in its position controller), also after the position error's feedback, acceleration to
+        ``a_max_m_s2``; ArduCopter ignores a GUIDED position target outside its fence, PX4 takes it and the
+        fence's breach action acts when the vehicle gets there.
         """
         if velocity_ned is None and position_ned is None and acceleration_ned is None:
             return self._deny("setpoint has neither position, velocity nor acceleration")
@@ -346,6 +354,10 @@ class Vehicle:
         if self.config.flavour is Flavour.ARDUPILOT and velocity_ned is None and position_ned is not None \
                 and acceleration_ned is not None:  # ArduCopter's GUIDED has no position + acceleration target
             return Result.denied("setpoint ignored: position with acceleration needs a velocity")
+        fence = self.config.geofence
+        if self.config.flavour is Flavour.ARDUPILOT and position_ned is not None and fence is not None \
+                and not fence.inside(np.asarray(position_ned, float)):  # ArduCopter: DEST_OUTSIDE_FENCE, ignored
+            return Result.denied("setpoint ignored: destination outside the fence")
         v = None if velocity_ned is None else _clip_velocity(np.asarray(velocity_ned, float), self.config)
         p = None if position_ned is None else np.asarray(position_ned, float)
         a = None if acceleration_ned is None else _clip_acceleration(np.asarray(acceleration_ned, float), self.config)
@@ -398,7 +410,9 @@ class Vehicle:
         a = math.sqrt(dv[0] * dv[0] + dv[1] * dv[1] + dv[2] * dv[2]) / dt
         if a > cfg.a_max_m_s2:
             dv *= cfg.a_max_m_s2 / a
+        v_old = self.velocity_ned
         self.velocity_ned = _clip_velocity(self.velocity_ned + dv, cfg)
+        self._tilt((self.velocity_ned - v_old) / dt)
         if not self.flying:
             if self.velocity_ned[2] < -0.05:  # climbing away from the ground
                 self.landed = Landed.IN_AIR if self.mode is not Mode.TAKEOFF else Landed.TAKEOFF
@@ -410,6 +424,15 @@ class Vehicle:
             self.yaw_rad = math.atan2(ve, vn)
         self._ground_contact(t)
         self._mode_progress(t)
+
+    def _tilt(self, accel_ned: np.ndarray) -> None:
+        """Roll and pitch that point a multirotor's thrust along (a − g) at its yaw (no attitude rate limit)."""
+        c, s_ = math.cos(self.yaw_rad), math.sin(self.yaw_rad)
+        a_fwd = c * accel_ned[0] + s_ * accel_ned[1]
+        a_right = -s_ * accel_ned[0] + c * accel_ned[1]
+        lift = max(G - accel_ned[2], 1.0)
+        self.pitch_rad = -math.atan2(a_fwd, lift)
+        self.roll_rad = math.atan2(a_right * math.cos(self.pitch_rad), lift)
 
     def _ground_contact(self, t: float) -> None:
         if self.position_ned[2] < 0.0 or not self.flying or self.velocity_ned[2] < 0.0:
@@ -454,7 +477,7 @@ class Vehicle:
                         return np.zeros(3)  # ArduCopter needs a takeoff first
                     v = sp.velocity_ned if sp.velocity_ned is not None else self.velocity_ned
                     if sp.position_ned is not None:  # position error feedback on top of the velocity feedforward
-                        v = v + (sp.position_ned - self.position_ned) * cfg.hold_gain_1_s
+                        v = _clip_velocity(v + (sp.position_ned - self.position_ned) * cfg.hold_gain_1_s, cfg)
                     if sp.acceleration_ned is not None:
                         v = v + cfg.tau_s * sp.acceleration_ned
                     return v

@@ -41,6 +41,24 @@ class Received:
 
 
 @dataclass(frozen=True)
+class FieldScan:
+    """A field radar's scan (`radar_source` zenoh/sapient); it is put in the mission frame with the pose of
+    its measurement time when the step uses it."""
+
+    scan: schema.RadarScan
+    now: float
+
+
+@dataclass(frozen=True)
+class PoseSample:
+    """The vehicle's pose (`companion.sensing.transform.Pose`: position, attitude, on the mission clock) from
+    the autopilot's telemetry, for a field radar's scans."""
+
+    pose: Any
+    now: float
+
+
+@dataclass(frozen=True)
 class Joined:
     agent_id: int
     now: float
@@ -69,7 +87,7 @@ class Wake:
     now: float
 
 
-StepInput = Tick | Received | Joined | Left | Solved | Wake
+StepInput = Tick | Received | FieldScan | PoseSample | Joined | Left | Solved | Wake
 
 # ---------------------------------------------------------------- actions
 
@@ -93,11 +111,12 @@ class Solve:
 
 @dataclass(frozen=True)
 class Adopt:
-    """A new plan to fly (ARCHITECTURE step 7); `controls` of a fresh solve, None for shifted and hold plans."""
+    """A new plan to fly (docs/architecture.md "One planning step", 7); `controls` of a fresh solve, None for shifted and hold plans."""
 
     step: int
     plan: schema.Plan
     controls: Array | None
+    start_state_enu: Array | None = None  # the state [p, v] the plan was made from, at its step start
 
 
 @dataclass(frozen=True)

@@ -1,4 +1,4 @@
-"""One agent's planning step as a sans-I/O state machine (ARCHITECTURE "One planning step", steps 2–6).
+"""One agent's planning step as a sans-I/O state machine (docs/architecture.md "One planning step", 2–6).
 
 Inputs (`companion.step.events`): a tick per step, radar reports, peers' estimates and plans,
 liveliness join/leave, solver answers, wake-ups; operator commands through `command`. Answers
@@ -30,14 +30,17 @@ from typing import Any
 import numpy as np
 
 from companion import pipeline, plausibility, schema
-from companion.core.estimation.particle_filter import GaussianResetFilter
+from companion.core.estimation.particle_filter import Covered, GaussianResetFilter
 from companion.core.planning.p3 import Weights
 from companion.mission import AgentConfigIn, MissionIn
-from companion.safety import SafetyDecision, SafetyInputs, SafetySupervisor
+from companion.safety import SafetyDecision, SafetyInputs, SafetySupervisor, track_of_plan, track_of_state
 from companion.slots import Slot, constant_velocity_plan, predicted_plan, schedule
+from companion.sensing import field_radar
+from companion.sensing.field_radar import FieldRadarState
+from companion.sensing.transform import Mounting
 from companion.step.admission import PeerStore
-from companion.step.events import (Action, Adopt, Dropped, Joined, Left, Publish, Received, Solve, Solved, StepDone,
-                                   StepInput, Tick, Wake, WaitUntil)
+from companion.step.events import (Action, Adopt, Dropped, FieldScan, Joined, Left, PoseSample, Publish, Received,
+                                   Solve, Solved, StepDone, StepInput, Tick, Wake, WaitUntil)
 
 Array = pipeline.Array
 log = logging.getLogger(__name__)
@@ -50,6 +53,10 @@ class StepConfig:
     agent_id: int
     lockstep: bool = True  # someone (the bridge, the runner) waits for the team: waits bounded by peer_wait_s
     radar_per_step: bool = True  # radar reports carry the step (the simulated radar); False: newest fresh report
+    #: "sim": the bridge's world-frame SimRadar; "zenoh"/"sapient": a field radar's scans (FieldScan inputs)
+    radar_source: str = "sim"
+    mounting: Mounting = Mounting()
+    radar_max_age_s: float = 1.0
     peer_wait_s: float = 2.0
     fuse_window_s: float = 0.3
     per_solve_budget_s: float = 0.5
@@ -59,7 +66,12 @@ class StepConfig:
     def of(cls, cfg: AgentConfigIn) -> "StepConfig":
         sim = cfg.clock == "sim"
         return cls(cfg.agent_id, lockstep=sim and cfg.lockstep, radar_per_step=sim, peer_wait_s=cfg.peer_wait_s,
-                   fuse_window_s=cfg.fuse_window_s, per_solve_budget_s=cfg.per_solve_budget_s)
+                   fuse_window_s=cfg.fuse_window_s, per_solve_budget_s=cfg.per_solve_budget_s,
+                   radar_source=cfg.radar_source, mounting=cfg.radar.mounting(), radar_max_age_s=cfg.radar.max_age_s)
+
+    @property
+    def field_radar(self) -> bool:
+        return self.radar_source != "sim"
 
 
 class Phase(str, enum.Enum):
@@ -122,9 +134,11 @@ class StepMachine:
         self.my_plan_time: float | None = None
         self.my_controls: Array | None = None  # the last solved plan's controls (warm start of the next solve)
         self.solver_failed = False
+        self.peer_states: dict[int, schema.Status] = {}  # the newest status with a position of each peer
         self.last_tick: int | None = None  # newest step ticked
         self.last_step: int | None = None  # newest step finished
         self._radar_latest: tuple[schema.SimRadar, float] | None = None  # radar_per_step False: report, arrival
+        self.field = FieldRadarState()  # a field radar's scans awaiting the next step
         self._clock_ref: tuple[float, float] | None = None  # (mission time, `now`) of the newest tick started
         self._cur: _Step | None = None
         self._pending: Tick | None = None
@@ -137,6 +151,10 @@ class StepMachine:
             self._on_tick(inp, out)
         elif isinstance(inp, Received):
             self._on_received(inp, out)
+        elif isinstance(inp, FieldScan):
+            field_radar.accept(self.field, [inp.scan])
+        elif isinstance(inp, PoseSample):
+            self.field.poses.add(inp.pose)
         elif isinstance(inp, Joined):
             if inp.agent_id != self.id:
                 self.live.add(inp.agent_id)
@@ -176,14 +194,38 @@ class StepMachine:
             self._event(out, now, "safety", f"operator {cmd.command}", "warning")
         return ok, reason, out
 
-    def supervise(self, now: float, position_enu_m: Array, heartbeat_time: float | None) -> SafetyDecision:
-        """One pass of the safety supervisor over the step's state (`now` on the mission clock)."""
+    def supervise(self, now: float, position_enu_m: Array, heartbeat_time: float | None,
+                  plan_velocity_enu_m_s: Array | None = None) -> SafetyDecision:
+        """One pass of the safety supervisor over the step's state (`now` on the mission clock); the velocity
+        to check is `plan_velocity_enu_m_s` (the plan tracker's), by default the plan's next velocity."""
         plan_v = None if self.my_plan is None else np.asarray(self.my_plan.velocities_enu[0])
+        if plan_v is not None and plan_velocity_enu_m_s is not None:
+            plan_v = np.asarray(plan_velocity_enu_m_s, float)
         return self.safety.update(SafetyInputs(
             now=now, position_enu_m=position_enu_m, plan_velocity_enu_m_s=plan_v, plan_time=self.my_plan_time,
             estimate_time=self.fused_time, last_peer_message_time=self.last_peer_time,
             expects_peers=bool(self.live) or self.last_peer_time is not None, last_heartbeat_time=heartbeat_time,
-            solver_failed=self.solver_failed))
+            solver_failed=self.solver_failed,
+            peers=tuple(track_of_plan(i, p.time_pertaining, self.dt, p.positions_enu, p.velocities_enu)  # type: ignore[arg-type]
+                        for i, p in sorted(self.store.last_plan.items())),
+            peer_states=tuple(track_of_state(i, st.time_pertaining, st.position_enu, st.velocity_enu,  # type: ignore[arg-type]
+                                             self.safety.limits.lookahead_s)
+                              for i, st in sorted(self.peer_states.items()))))
+
+    def observe_status(self, st: schema.Status) -> str | None:
+        """A peer's status: its reported position for the safety supervisor; why not, or None when kept."""
+        sid = st.sender_agent_id
+        if sid is None or sid == self.id:
+            return f"status under {'no' if sid is None else 'our own'} agent id from {st.sender}"
+        if st.position_enu is None or st.velocity_enu is None:
+            return None  # no position yet: nothing to keep
+        if not (self.bounds._inside(np.asarray(st.position_enu, float)[None, :], plausibility.AREA_SLACK_M)
+                and self.bounds._speed_ok(np.asarray(st.velocity_enu, float))):
+            return f"implausible status of agent {sid}: position far outside the area or speed above the limit"
+        held = self.peer_states.get(sid)
+        if held is None or st.time_pertaining >= held.time_pertaining:
+            self.peer_states[sid] = st
+        return None
 
     @property
     def busy(self) -> bool:
@@ -251,7 +293,7 @@ class StepMachine:
                                positions_enu=tuple(map(tuple, np.tile(state[0:3], (T, 1)))),
                                velocities_enu=tuple(map(tuple, np.zeros((T, 3)))), solve_status="hold", solve_time_s=0.0)
             out.append(Publish("plan", plan))
-            out.append(Adopt(tick.step, plan, None))
+            out.append(Adopt(tick.step, plan, None, state))
             self.my_plan, self.my_plan_time, self.fused_time = plan, tick.t, tick.t
             self.last_step = tick.step
             out.append(StepDone(tick.step, 0.0, None))
@@ -308,7 +350,10 @@ class StepMachine:
             phase = cur.phase
             try:
                 if phase is Phase.RADAR:
-                    if self.cfg.radar_per_step and cur.step not in self.store.radar and now < cur.deadline:
+                    if self.cfg.field_radar:
+                        if self.cfg.lockstep and not field_radar.ready_for(self.field, cur.t) and now < cur.deadline:
+                            break
+                    elif self.cfg.radar_per_step and cur.step not in self.store.radar and now < cur.deadline:
                         break
                     self._estimate(cur, now, out)
                 elif phase is Phase.ESTIMATES:
@@ -343,18 +388,24 @@ class StepMachine:
     def _estimate(self, cur: _Step, now: float, out: list[Action]) -> None:
         """Step 3: the particle filter, then publish our estimate (step 4's input for the team)."""
         cur.record["radar_wait_s"] = now - cur.mark
-        if self.cfg.radar_per_step:
-            r = self.store.radar.pop(cur.step, None)
-        else:
-            latest, self._radar_latest = self._radar_latest, None
-            r = latest[0] if latest is not None and now - latest[1] <= self.dt else None
-        y = None if r is None or not r.detected or r.measurement is None else np.asarray(r.measurement, float)
-        cur.y = y
         pos = cur.state[0:3]
-        if self.tracking:
-            res = pipeline.local_estimate(self.filter, *self.fused, self.predicted_control, y, pos, self.rng)
+        Sigma: Array | None = None
+        covered: Covered | None = None
+        if self.cfg.field_radar:
+            y, Sigma, covered = self._field_radar(cur, pos)
         else:
-            res = pipeline.initial_estimate(self.filter, *self.fused, y, pos, self.rng)
+            if self.cfg.radar_per_step:
+                r = self.store.radar.pop(cur.step, None)
+            else:
+                latest, self._radar_latest = self._radar_latest, None
+                r = latest[0] if latest is not None and now - latest[1] <= self.dt else None
+            y = None if r is None or not r.detected or r.measurement is None else np.asarray(r.measurement, float)
+        cur.y = y
+        if self.tracking:
+            res = pipeline.local_estimate(self.filter, *self.fused, self.predicted_control, y, pos, self.rng, Sigma,
+                                          covered)
+        else:
+            res = pipeline.initial_estimate(self.filter, *self.fused, y, pos, self.rng, Sigma, covered)
         self.tracking = True
         if res.degenerate:
             self._event(out, now, "error", "particle filter degenerate: kept the predicted prior", "warning", cur.step)
@@ -369,6 +420,20 @@ class StepMachine:
             self._event(out, now, "detection", "target detected", step=cur.step)
         wait = self.cfg.peer_wait_s if self.cfg.lockstep else max(0.0, cur.start + self.cfg.fuse_window_s / 2 - now)
         self._enter(cur, Phase.ESTIMATES, now, now + wait)
+
+    def _field_radar(self, cur: _Step, pos: Array) -> tuple[Array | None, Array | None, Covered | None]:
+        """The field radar's verdict for this step against the prior the filter will predict (eq. state_prediction)."""
+        model = self.filter.model
+        mean, cov = self.fused
+        if self.tracking:
+            mean = model.step(mean, self.predicted_control)
+            cov = model.Phi @ cov @ model.Phi.T + self.filter.Q
+        verdict = field_radar.select(self.field, self.cfg.mounting, cur.t, pos, mean, cov, self.cfg.radar_max_age_s)
+        cur.record.update(radar=verdict.kind, radar_clutter=verdict.clutter,
+                          radar_refused=dict(self.field.refused))
+        if verdict.ret is not None:
+            cur.record["radar_age_s"] = round(verdict.ret.age_s, 4)
+        return field_radar.filter_inputs(verdict, self.cfg.mounting)
 
     def _fuse(self, cur: _Step, now: float, out: list[Action]) -> None:
         """Step 4: covariance intersection over our estimate and the team's of this step; then ask for P1."""
@@ -431,7 +496,7 @@ class StepMachine:
         return peers
 
     def _solve_p3(self, cur: _Step, now: float, out: list[Action]) -> None:
-        """Step 6: P3 with the peers' plans (ARCHITECTURE: sequential planning)."""
+        """Step 6: P3 with the peers' plans (docs/architecture.md "One planning step", 6)."""
         assert cur.prediction is not None and cur.slot is not None
         cur.record["plan_wait_s"] = now - cur.mark
         peers = self._peer_plans(cur)
@@ -448,7 +513,7 @@ class StepMachine:
             pipeline.shifted_controls(self.my_controls, self.ps.horizon)), deadline))
 
     def _planned(self, cur: _Step, now: float, result: Any, error: str | None, out: list[Action]) -> None:
-        """The P3 answer, or the fallback: the previous plan shifted, else hold (ARCHITECTURE "One planning step")."""
+        """The P3 answer, or the fallback: the previous plan shifted, else hold (docs/architecture.md "One planning step")."""
         T = self.ps.horizon
         if error is None and not isinstance(result, pipeline.P3Outcome):
             error = f"not a P3 answer: {type(result).__name__}"
@@ -458,6 +523,9 @@ class StepMachine:
             positions, velocities, status = result.positions, result.velocities, result.status
             self.my_controls = result.controls
             self.solver_failed = False
+            if status == "recovery":  # hard constraints left no plan: fly the safest one (docs/planner.md)
+                cur.record["recovery"] = result.message[:200]
+                self._event(out, now, "safety", f"P3 recovery plan: {result.message[:200]}", "warning", cur.step)
         else:
             self.my_controls = None
             if self.my_plan is not None and len(self.my_plan.positions_enu) == T:
@@ -475,7 +543,7 @@ class StepMachine:
                            velocities_enu=tuple(map(tuple, velocities)), solve_status=status,
                            solve_time_s=solve_time, predicted=status == "shifted")
         out.append(Publish("plan", plan))
-        out.append(Adopt(cur.step, plan, self.my_controls if usable else None))
+        out.append(Adopt(cur.step, plan, self.my_controls if usable else None, cur.state))
         self.my_plan, self.my_plan_time = plan, cur.t
         cur.record.update(status=status, solver_s=solve_time, peers=list(cur.peers), late_peers=cur.late_peers,
                           objective=result.objective if usable else None)

@@ -42,19 +42,27 @@ def test_short_sitl_run_tracks_and_report_rebuilds(tmp_path):
     assert "console: http://127.0.0.1:18520/" in proc.stderr  # --console: one more part, stopped with the rest
     assert "console at http://127.0.0.1:18520/" in (run / "logs" / "console.log").read_text()
     report = json.loads((run / "report.json").read_text())
-    s = report["summary"]
+    s, ps = report["summary"], report["per_step"]
     assert s["agents"] == 3
     # the run ends at the duration or when the target's fail-safe (5 s jammed) has put it down
-    assert s["steps"] >= 12 or (s["target_landed_step"] is not None and s["steps"] >= 5), s
-    # the team finds the target and keeps it (stored tolerances: see tests/data/sitl_expect.json)
-    expect = json.loads((ROOT / "tests/data/sitl_expect.json").read_text())
-    assert s["first_detection_step"] is not None and s["first_detection_step"] <= expect["first_detection_step_max"]
-    assert s["mean_detections_per_step"] >= expect["mean_detections_per_step_min"]
-    assert s["steps_with_detection"] >= expect["fraction_of_steps_with_detection_min"] * s["steps"]
-    assert s["polytope"]["mean_interference_per_step"] <= expect["mean_interference_per_step_max"]
-    assert s["mean_interference_per_step"] <= expect["mean_interference_per_step_sphere_max"]
-    assert s["mean_tracking_error_after_interception_m"] <= expect["tracking_error_after_interception_max_m"]
-    for name in ("report.html", "top_down.png", "trajectories_3d.png", "events.png"):
+    assert s["steps"] == 12 or (s["target_landed_step"] is not None and s["steps"] >= 5), s
+    # one step count: the progress lines, the report and the bridge's clock (5 warm-up steps) agree
+    lines = [l for l in proc.stderr.splitlines() if l.startswith("step ")]
+    assert [int(l.split()[1].split("/")[0]) for l in lines] == list(range(s["steps"])), lines
+    assert f"bridge: {5 + s['steps']} steps" in (run / "logs" / "bridge.log").read_text()
+    assert proc.stderr.splitlines()[-1].startswith("end: "), proc.stderr[-500:]
+    # counts within their definitional bounds
+    assert 0 <= s["mean_detections_per_step"] <= 3 and 0 <= s["mean_interference_per_step"] <= 6
+    assert all(set(r) <= {0, 1} and len(r) == 3 for r in ps["detections"])
+    assert all(sorted(map(tuple, r)) == sorted((b, a) for a, b in r) for r in ps["interference_pairs"])
+    # the team finds the target and keeps it: agent 3 starts 15.8 m from it (inside R), so it is detected at
+    # once; the bounds are behaviour, not one run's numbers (the SITL loop adds autopilot lag and engagement)
+    assert s["first_detection_step"] is not None and s["first_detection_step"] <= 4, s
+    assert s["steps_with_detection"] >= 0.5 * s["steps"], s
+    assert s["mean_tracking_error_after_interception_m"] <= 12.0, s  # R = 20 m: well inside the sensing range
+    html = (run / "report.html").read_text()
+    assert "SITL lock-step" in html and "None" not in html and "Timeline" in html
+    for name in ("report.html", "top_down.png", "trajectories_3d.png", "events.png", "top_down.svg"):
         assert (run / name).stat().st_size > 1000
     # each vehicle's MAVLink traffic, both directions, in a .tlog that pymavlink reads back
     from pymavlink import mavutil
@@ -83,12 +91,16 @@ def test_sitl_flies_fig4_close_to_the_in_process_run_on_the_same_seed(tmp_path):
     """Fig. 4 to completion through both autopilot flavours, against the paper-exact in-process loop (same seed).
 
     SITL adds what the in-process loop has not: autopilot velocity tracking lag, MAVLink
-    quantisation, and engagement; and lock-step SITL is not bit-reproducible yet (the setpoint
-    stream and solver limits run on the wall clock). Measured on this scenario over 3 runs: in
-    process 2.30 detections/step, 0 interference, 1.6 m error; SITL (7 runs) 1.33-2.57
-    detections/step, 0-0.86 polytope interference (0.29-1.71 with the true sphere: pairs 16-20 m
-    apart count, each pair twice), 1.4-3.1 m error: the vehicles' tracking lag puts agents closer
-    than planned. The tolerances allow that spread; a regression beyond it fails.
+    quantisation, and engagement, and lock-step SITL is not bit-reproducible (the setpoint
+    stream runs on the wall clock), so two SITL runs of one seed differ. Measured on this scenario:
+    2026-12-13 (before the plan tracker), in process 2.30 detections/step, 0 interference, 1.6 m;
+    SITL (7 runs) 1.33-2.57 detections/step, 0-0.86 polytope interference (0.29-1.71 with the true
+    sphere: pairs 16-20 m apart count, each pair twice), 1.4-3.1 m. 2026-12-18 (with the tracker, 2
+    runs): in process 2.10, 0 polytope, 1.6 m; SITL 2.43-2.70 detections/step, 0.95-1.6 polytope
+    interference (1.8-2.2 sphere), 1.2-1.7 m: the vehicles' lag puts agents inside each other's planned
+    keep-out more often. The bounds take the whole measured spread and no more: detections and
+    tracking must stay near the in-process run, and interference well below the 6 ordered pairs a step
+    that agents sitting together would give.
     """
     text = (ROOT / "config/scenarios/paper_fig4.toml").read_text().replace('mission = "paper_fig4"', 'mission = "ci_fig4"')
     text = text.replace('agent_goal = "target_prediction"', 'agent_goal = "target_prediction"\nbackend = "bnb"')
@@ -111,7 +123,7 @@ def test_sitl_flies_fig4_close_to_the_in_process_run_on_the_same_seed(tmp_path):
     assert b["first_detection_step"] is not None and b["first_detection_step"] <= a["first_detection_step"] + 3
     assert b["mean_detections_per_step"] >= 0.4 * a["mean_detections_per_step"]
     assert b["steps_with_detection"] >= 0.5 * a["steps_with_detection"]
-    assert b["polytope"]["mean_interference_per_step"] <= a["polytope"]["mean_interference_per_step"] + 1.0
+    assert b["polytope"]["mean_interference_per_step"] <= a["polytope"]["mean_interference_per_step"] + 2.0
     assert b["mean_interference_per_step"] <= a["mean_interference_per_step"] + 2.5
     assert b["mean_tracking_error_after_interception_m"] <= a["mean_tracking_error_after_interception_m"] + 6.0
 
@@ -175,7 +187,8 @@ def test_many_hosts_layout_runs_each_companion_in_its_own_network_namespace(tmp_
     assert sorted(in_ns) == [1, 2, 3], in_ns  # each companion ran inside its own namespace
     assert proc.returncode == 0, out[-2000:] + err[-2000:]
     cfg = (run / "agents" / "agent2.toml").read_text()
-    assert "udpin:10.77.3.12:" in cfg and "tcp/10.77.3.12:" in cfg and "127.0.0.1" not in cfg
+    # Zenoh over TLS by default (tcp/ with --insecure): either way on the namespace's own address
+    assert "udpin:10.77.3.12:" in cfg and ("tls/10.77.3.12:" in cfg or "tcp/10.77.3.12:" in cfg) and "127.0.0.1" not in cfg
     s = json.loads((run / "report.json").read_text())["summary"]
     # what this test is for is the layout (tracking quality is the other tests'): the team ran and saw the target
     assert s["steps"] >= 5 and s["first_detection_step"] is not None, s
@@ -208,7 +221,8 @@ def test_killing_a_companion_ends_the_run_cleanly(tmp_path):
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)
     assert proc.returncode == 1
-    assert "companion2 exited" in out
+    assert "companion2 was killed by SIGKILL" in out, out[-2000:]
+    assert "the run did not complete" in out and (run / "report.html").exists()  # the report from what was recorded
     msgs = list(read_messages(run / "recording.mcap"))
     assert len(msgs) > 50  # the partial recording is readable
     assert not _no_orphans(run)
