@@ -1,88 +1,119 @@
 """The `trackjam plan` instance file: one P3 problem as JSON (mission ENU frame, SI units).
 
-Validated strictly; a bad field is reported by its name (e.g. `weights.w2`).
+The schema is `companion.instance_schema.P3InstanceIn` (pydantic, re-exported here with the other
+models). `problem_from_json` first checks the plain JSON by hand — exactly the values the schema
+accepts, a subset of its coercions (numbers as JSON numbers, no booleans) — and builds the problem
+without importing pydantic, which `trackjam plan` would otherwise spend most of its start-up on;
+anything else goes through the schema, so a bad field is still reported by its name
+(e.g. `weights.w2`).
 """
 from __future__ import annotations
 
-from typing import Annotated, Literal
+import math
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-from pydantic import Field, field_validator, model_validator
 
 from companion import defaults as D
 from companion.core.geometry import Cuboid
 from companion.core.models import PointMassModel
 from companion.core.planning.p3 import P3Problem, Weights
-from companion.strict import NonNeg, Positive, Strict, Vec3, Vec6, format_validation_error
 
-__all__ = ["WeightsIn", "ObstacleIn", "P3InstanceIn", "problem_to_instance", "format_validation_error"]
+if TYPE_CHECKING:
+    from companion.instance_schema import ObstacleIn, P3InstanceIn, WeightsIn, format_validation_error
 
+__all__ = ["WeightsIn", "ObstacleIn", "P3InstanceIn", "InstanceError", "problem_from_json", "problem_to_instance",
+           "format_validation_error"]
 
-class WeightsIn(Strict):
-    w1: NonNeg = D.WEIGHT
-    w2: NonNeg = D.WEIGHT
-    w3: NonNeg = D.WEIGHT
-
-
-class ObstacleIn(Strict):
-    min: Vec3
-    max: Vec3
-
-    @model_validator(mode="after")
-    def _ordered(self) -> "ObstacleIn":
-        if not all(h > l for l, h in zip(self.min, self.max)):
-            raise ValueError("every max coordinate must exceed the min coordinate")
-        return self
+_SCHEMA_NAMES = ("WeightsIn", "ObstacleIn", "P3InstanceIn", "format_validation_error")
+_KEYS = {"horizon", "dt", "eta", "mass", "v_max", "u_max", "radius", "weights", "agent_state", "goal",
+         "target_prediction", "peer_plans", "obstacles", "interference_polytope"}
+_POSITIVE = {"dt": D.DT_S, "mass": D.MASS_KG, "v_max": D.AGENT_V_MAX_M_S, "u_max": D.AGENT_U_MAX_N,
+             "radius": D.RADAR_RANGE_M}
+_MAX_HORIZON = 50
 
 
-class P3InstanceIn(Strict):
-    horizon: Annotated[int, Field(ge=1, le=50)]
-    dt: Positive = D.DT_S
-    eta: Annotated[float, Field(ge=0, lt=1)] = D.ETA
-    mass: Positive = D.MASS_KG
-    v_max: Positive = D.AGENT_V_MAX_M_S
-    u_max: Positive = D.AGENT_U_MAX_N
-    radius: Positive = D.RADAR_RANGE_M
-    weights: WeightsIn = WeightsIn()
-    agent_state: Vec6
-    goal: Vec3
-    target_prediction: list[Vec3]
-    peer_plans: dict[str, list[Vec3]] = {}
-    obstacles: list[ObstacleIn] = []
-    interference_polytope: Literal["inscribed", "circumscribed"] = "inscribed"
+def __getattr__(name: str) -> Any:
+    """The pydantic models, imported on first use (PEP 562)."""
+    if name in _SCHEMA_NAMES:
+        from companion import instance_schema
 
-    @field_validator("peer_plans")
-    @classmethod
-    def _peer_ids(cls, v: dict[str, list[list[float]]]) -> dict[str, list[list[float]]]:
-        for k in v:
-            if not k.isdigit() or int(k) < 1:
-                raise ValueError(f"peer id {k!r} must be a positive integer")
-        return v
+        return getattr(instance_schema, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
-    @model_validator(mode="after")
-    def _lengths(self) -> "P3InstanceIn":
-        if len(self.target_prediction) != self.horizon:
-            raise ValueError(f"target_prediction has {len(self.target_prediction)} rows, horizon is {self.horizon}")
-        for k, plan in self.peer_plans.items():
-            if len(plan) != self.horizon:
-                raise ValueError(f"peer_plans.{k} has {len(plan)} rows, horizon is {self.horizon}")
-        return self
 
-    def to_problem(self) -> P3Problem:
-        return P3Problem(
-            model=PointMassModel(self.dt, self.eta, self.mass),
-            horizon=self.horizon,
-            v_max=self.v_max,
-            u_max=self.u_max,
-            radius=self.radius,
-            weights=Weights(self.weights.w1, self.weights.w2, self.weights.w3),
-            agent_state=np.array(self.agent_state),
-            goal=np.array(self.goal),
-            target_prediction=np.array(self.target_prediction),
-            peer_plans={int(k): np.array(v) for k, v in self.peer_plans.items()},
-            obstacles=[Cuboid(tuple(o.min), tuple(o.max)) for o in self.obstacles],  # type: ignore[arg-type]
-            interference_polytope=self.interference_polytope,
-        )
+class InstanceError(ValueError):
+    """The instance does not validate; the message names the field."""
+
+
+def _num(x: object) -> bool:
+    return type(x) in (int, float) and math.isfinite(x)  # type: ignore[arg-type]
+
+
+def _vec(x: object, n: int) -> bool:
+    return type(x) is list and len(x) == n and all(_num(v) for v in x)
+
+
+def _rows(x: object, n: int) -> bool:
+    return type(x) is list and len(x) == n and all(_vec(r, 3) for r in x)
+
+
+def _fast(raw: object) -> P3Problem | None:
+    """The problem when `raw` is plainly valid (every check of the schema, done by hand), else None."""
+    if type(raw) is not dict or not set(raw) <= _KEYS:
+        return None
+    T = raw.get("horizon")
+    if type(T) is not int or not 1 <= T <= _MAX_HORIZON:
+        return None
+    vals = {k: raw.get(k, d) for k, d in _POSITIVE.items()}
+    if not all(_num(v) and v > 0 for v in vals.values()):
+        return None
+    eta = raw.get("eta", D.ETA)
+    w = raw.get("weights", {})
+    if not (_num(eta) and 0 <= eta < 1) or type(w) is not dict or not set(w) <= {"w1", "w2", "w3"}:
+        return None
+    weights = {k: w.get(k, D.WEIGHT) for k in ("w1", "w2", "w3")}
+    if not all(_num(v) and v >= 0 for v in weights.values()):
+        return None
+    if not (_vec(raw.get("agent_state"), 6) and _vec(raw.get("goal"), 3) and _rows(raw.get("target_prediction"), T)):
+        return None
+    peers = raw.get("peer_plans", {})
+    if type(peers) is not dict or not all(type(k) is str and k.isdigit() and int(k) >= 1 and _rows(v, T)
+                                          for k, v in peers.items()):
+        return None
+    obstacles = raw.get("obstacles", [])
+    if type(obstacles) is not list or not all(
+            type(o) is dict and set(o) == {"min", "max"} and _vec(o["min"], 3) and _vec(o["max"], 3)
+            and all(h > lo for lo, h in zip(o["min"], o["max"])) for o in obstacles):
+        return None
+    polytope = raw.get("interference_polytope", "inscribed")
+    if polytope not in ("inscribed", "circumscribed"):
+        return None
+    return P3Problem(
+        model=PointMassModel(float(vals["dt"]), float(eta), float(vals["mass"])), horizon=T,
+        v_max=float(vals["v_max"]), u_max=float(vals["u_max"]), radius=float(vals["radius"]),
+        weights=Weights(*(float(weights[k]) for k in ("w1", "w2", "w3"))),
+        agent_state=np.array(raw["agent_state"], float), goal=np.array(raw["goal"], float),
+        target_prediction=np.array(raw["target_prediction"], float),
+        peer_plans={int(k): np.array(v, float) for k, v in peers.items()},
+        obstacles=[Cuboid(tuple(map(float, o["min"])), tuple(map(float, o["max"]))) for o in obstacles],  # type: ignore[arg-type]
+        interference_polytope=polytope,
+    )
+
+
+def problem_from_json(raw: object) -> P3Problem:
+    """The P3 problem of a parsed instance file; InstanceError (one line, naming the field) if invalid."""
+    problem = _fast(raw)
+    if problem is not None:
+        return problem
+    from pydantic import ValidationError
+
+    from companion.instance_schema import P3InstanceIn, format_validation_error
+
+    try:
+        return P3InstanceIn.model_validate(raw).to_problem()
+    except ValidationError as exc:
+        raise InstanceError(format_validation_error(exc)) from exc
 
 
 def problem_to_instance(problem: P3Problem) -> dict[str, object]:

@@ -16,12 +16,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from pydantic import ValidationError
-
     from companion.cli.errors import UsageError
     from companion.core.planning.backends import BackendUnavailable, available_backends
     from companion.core.planning.p3 import solve_p3
-    from companion.instances import P3InstanceIn, format_validation_error
+    from companion.instances import InstanceError, problem_from_json
 
     try:
         text = sys.stdin.read() if args.instance == "-" else open(args.instance, encoding="utf-8").read()
@@ -32,9 +30,9 @@ def run(args: argparse.Namespace) -> int:
     except json.JSONDecodeError as exc:
         raise UsageError(f"instance is not valid JSON: {exc}") from exc
     try:
-        problem = P3InstanceIn.model_validate(raw).to_problem()
-    except ValidationError as exc:
-        raise UsageError(f"invalid instance: {format_validation_error(exc)}") from exc
+        problem = problem_from_json(raw)
+    except InstanceError as exc:
+        raise UsageError(f"invalid instance: {exc}") from exc
     if args.backend not in available_backends():
         raise UsageError(f"unknown backend {args.backend!r}; choose from {available_backends()}")
     if args.time_limit is not None and not args.time_limit > 0:
