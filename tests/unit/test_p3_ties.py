@@ -14,7 +14,8 @@ EXAMPLE = Path(__file__).resolve().parents[2] / "config" / "examples" / "p3_thre
 
 def _fig4_agent1():
     """Fig. 4, t = 0, agent 1: detections at τ = 2, 3, 4 can be had along many paths (a known tie)."""
-    return P3InstanceIn.model_validate(json.loads(EXAMPLE.read_text())).to_problem()
+    problem = P3InstanceIn.model_validate(json.loads(EXAMPLE.read_text())).to_problem()
+    return dataclasses.replace(problem, tie_break=TIE_BREAK)
 
 
 def _backends() -> list[str]:

@@ -14,11 +14,12 @@ whose polytope is out of reach of the agent at that step are fixed (see
 `disjunctions`). Neither changes the optimum.
 
 Ties: P3 has many exactly tied optima (the same detections, interference and terminal point reached by
-different paths), and solvers break them differently. Every form adds the tie-break ε‖U‖²
-(`TIE_BREAK`, ε = 1e-6 per N², on the controls): strictly convex, so for a given choice of options the
-plan is unique, and among tied choices the least control effort wins — the same plan from `bnb`, SCIP
-and Gurobi. It is part of the reported objective; it moves the P3 optimum by at most
-ε · 3T · u_max² (0.019 at T = 10, u_max = 25 N).
+different paths), and solvers break them differently. `P3Problem.tie_break` = ε > 0 (`TIE_BREAK` =
+1e-6 per N² is the tested value) adds ε‖U‖² on the controls to every form: strictly convex, so for a
+given choice of options the plan is unique, and among tied choices the least control effort wins —
+the same plan from `bnb`, SCIP and Gurobi. It is part of the reported objective; it moves the P3
+optimum by at most ε · 3T · u_max² (0.019 at T = 10, u_max = 25 N). Off (0) by default: SCIP does
+not close its 1e-9 gap on the ε‖U‖² epigraph (T = 3 instances end on a 60 s limit).
 
 Two generic forms of the same problem: the big-M MIQP (`build_p3`, for SCIP and Gurobi)
 and the disjunctive QP in the controls (`p3_disjunctive`, for the structured `bnb`), whose
@@ -53,7 +54,7 @@ from companion.core.planning.trajectory import TrajectoryVars, add_trajectory
 
 Array = NDArray[np.float64]
 
-#: ε of the tie-break ε‖U‖² (see the module docstring); tests set it on the problem to 0 to see ties
+#: ε of the tie-break ε‖U‖² (see the module docstring): the value `P3Problem.tie_break` is tested with
 TIE_BREAK = 1e-6
 
 
@@ -99,7 +100,7 @@ class P3Problem:
     #: every hard constraint loosened by this (m): the recovery plan's second stage
     relax_m: float = 0.0
     #: ε of the tie-break ε‖U‖² (per N²; 0: the paper's objective, with its tied optima)
-    tie_break: float = TIE_BREAK
+    tie_break: float = 0.0
 
     def __post_init__(self) -> None:
         _check_hard_fields(self)
