@@ -29,8 +29,10 @@ def test_fuzz_zenoh_and_mavlink_against_running_bridge_and_companion(tmp_path):
     import zenoh
 
     rng = np.random.default_rng(2026)
-    # paced: unpaced lock-step of one agent runs ~200 steps/s and the vehicle's battery would be flat mid-test
-    text = scenario_text("fuzz", 1, ZENOH_BASE, MAV_BASE, steps=10_000, max_speedup=20.0)
+    # paced at real time: a peer's message counts only one step either side of the current one, so the valid
+    # "first" messages put for step k+1 must arrive while the companion is still within a step of it (at 20x a
+    # loaded machine let the team run past it); unpaced, the vehicle's battery would also be flat mid-test
+    text = scenario_text("fuzz", 1, ZENOH_BASE, MAV_BASE, steps=10_000, max_speedup=1.0)
     with running_team(tmp_path, text, relay=True) as team:
         team.wait(lambda: team.step() >= 4 and 1 in team.status, 120, "the team to run 4 steps")
         s = team.session  # type: ignore[attr-defined]
