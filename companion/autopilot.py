@@ -126,6 +126,7 @@ class AutopilotLink:
         self.state = AutopilotState(flavour=None if flavour == "auto" else flavour)
         #: dropped input by reason (bad_crc, bad_signature, bad_data, wrong_source, bad_values); in Status.mavlink_rejected
         self.rejected: Counter[str] = Counter()
+        self.setpoints_sent = 0  # told to a lock-step bridge in step_done (schema.StepDone.setpoints_sent)
         self._send_lock = threading.Lock()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -295,6 +296,7 @@ class AutopilotLink:
                    setpoint_mask(position=p is not None, acceleration=a is not None),
                    float(pn[0]), float(pn[1]), float(pn[2]), float(vn[0]), float(vn[1]), float(vn[2]),
                    float(an[0]), float(an[1]), float(an[2]), 0, 0)
+        self.setpoints_sent += 1
 
     async def command(self, name: str, argument: float | str | None = None, timeout_s: float = 1.5) -> CommandResult:
         """arm | disarm | takeoff (rel. alt m) | set_mode (name) | land | rtl; waits for the COMMAND_ACK."""

@@ -328,6 +328,9 @@ class StepDone(_Message):
     kind: Literal["step_done"] = "step_done"
     step: Step
     duration_s: NonNeg | None = None  # wall time the step took
+    # SET_POSITION_TARGET_LOCAL_NED frames sent to the autopilot so far: the bridge integrates the step only once
+    # its vehicle has read them (a pty hands bytes over asynchronously, after the Zenoh message may have arrived)
+    setpoints_sent: Annotated[int, Field(ge=0)] | None = None
 
 
 class SimFault(_Message):

@@ -327,7 +327,8 @@ class Companion:
         if self.sim_clock:  # the bridge waits on these in lock-step; in real time they only inform
             now = self.clock.now()
             self._put("step_done", schema.StepDone(sender=str(self.id), time_pertaining=now, time_sent=now,
-                                                   step=done.step, duration_s=done.duration_s))
+                                                   step=done.step, duration_s=done.duration_s,
+                                                   setpoints_sent=self.link.setpoints_sent if self.link else None))
 
     def _drop(self, reason: str, key: str) -> None:
         """Count and log one rejected input (the count is published in Status.zenoh_rejected)."""

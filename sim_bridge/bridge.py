@@ -42,6 +42,7 @@ from sim_bridge.world import RadarReading, StepTruth, Target, jamming_and_interf
 
 log = logging.getLogger(__name__)
 REALTIME_TICK_S = 0.02
+SETPOINT_WAIT_S = 0.25  # lock-step: longest wait for setpoints in flight before a step is integrated
 
 
 @dataclass
@@ -51,6 +52,7 @@ class BridgeStats:
     wall_time_s: float = 0.0
     cpu_time_s: float = 0.0
     deadline_misses: int = 0
+    setpoint_waits_timed_out: int = 0
     step_done_received: int = 0
     dropped_messages: int = 0
     dropped: Counter[str] = field(default_factory=Counter)  # rejected Zenoh input by reason
@@ -154,6 +156,7 @@ class Bridge:
         self._live: set[int] = set()
         self._recorder_alive = False
         self._done: dict[int, int] = {}
+        self._setpoints_sent: dict[int, int] = {}  # per agent, from its step_done (lock-step hand-over)
         self._step_members: set[int] = set()  # companions alive when this step's clock went out
         self._progress = asyncio.Event()
         self._stop = asyncio.Event()
@@ -270,6 +273,8 @@ class Bridge:
             return
         agent = int(msg.sender)
         self._done[agent] = max(self._done.get(agent, -1), msg.step)
+        if msg.setpoints_sent is not None:
+            self._setpoints_sent[agent] = max(self._setpoints_sent.get(agent, 0), msg.setpoints_sent)
         self.stats.step_done_received += 1
         self._progress.set()
 
@@ -454,6 +459,7 @@ class Bridge:
             if self.sc.bridge.lockstep.max_speedup > 0:
                 await asyncio.sleep(max(0.0, w_step + dt / self.sc.bridge.lockstep.max_speedup - self._wall()))
             await _drain_pending_io()
+            await self._wait_setpoints()
             t0 = self.sim_time
             p0 = self.target.state[:3].copy()
             control = self._target_control(await control_task)
@@ -481,6 +487,27 @@ class Bridge:
                 await asyncio.wait_for(self._progress.wait(), remaining)
             except TimeoutError:
                 continue
+
+    async def _wait_setpoints(self) -> None:
+        """Let each vehicle read the setpoints its companion said it sent before step_done.
+
+        UDP datagrams are in the socket when the Zenoh message arrives, but a pty hands the bytes on from a
+        kernel worker, which a loaded machine runs late: integrating then would fly the step on the previous
+        setpoint and trip the emulated offboard-loss failsafe. Bounded by `SETPOINT_WAIT_S` of wall time
+        (a lossy link loses setpoints for good); counted in `stats.setpoint_waits_timed_out`.
+        """
+        deadline = self._wall() + SETPOINT_WAIT_S
+        while True:
+            behind = [sv.agent_id for sv in self.vehicles
+                      if sv.endpoint.setpoints_seen < self._setpoints_sent.get(sv.agent_id, 0)]
+            if not behind:
+                return
+            if self._wall() >= deadline or self._stop.is_set():
+                self.stats.setpoint_waits_timed_out += 1
+                log.debug("step %d: setpoints still in flight for agents %s", self.step, behind)
+                return
+            await asyncio.sleep(0.002)
+            await _drain_pending_io()
 
     async def _run_realtime(self, duration: float | None) -> None:
         dt = self.sc.dt_s

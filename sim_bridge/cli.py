@@ -84,5 +84,6 @@ async def _main(bridge: "Bridge", duration: float | None) -> int:
                   f"{sv.links.framer.skipped} bytes skipped", flush=True)
     print(f"bridge: {stats.steps} steps, {stats.sim_time_s:.1f} s simulated in {stats.wall_time_s:.2f} s wall "
           f"({stats.cpu_time_s:.2f} s CPU), deadline misses {stats.deadline_misses}, "
+          f"setpoint waits timed out {stats.setpoint_waits_timed_out}, "
           f"rejected MAVLink {dict(stats.rejected)}, rejected Zenoh {dict(stats.dropped)}", flush=True)
     return 0

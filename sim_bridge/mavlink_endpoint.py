@@ -119,6 +119,7 @@ class MavlinkEndpoint:
         self.signing = signing
         self.boot_time_s = boot_time_s
         self.rejected: Counter[str] = Counter()
+        self.setpoints_seen = 0
         self.received: Counter[str] = Counter()
         self.faults: VehicleFaults = NO_FAULTS  # set by the bridge from sim/fault/<id> (fault injection)
         self.denied_by_fault = 0
@@ -318,6 +319,7 @@ class MavlinkEndpoint:
     def _setpoint(self, link: str, msg: Any, now: float) -> None:
         if not self._for_me(msg.target_system, msg.target_component):
             return
+        self.setpoints_seen += 1  # accepted or not: a lock-step bridge waits for what the companion says it sent
         if msg.coordinate_frame != M.MAV_FRAME_LOCAL_NED:
             self.rejected["bad_setpoint_frame"] += 1
             return

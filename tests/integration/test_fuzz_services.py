@@ -25,6 +25,10 @@ ZENOH_BASE, MAV_BASE = 20000, 27000
 V_MAX = 20.0
 
 
+def _drop_lines(log_text: str) -> int:
+    return log_text.count("dropped message on")
+
+
 def test_fuzz_zenoh_and_mavlink_against_running_bridge_and_companion(tmp_path):
     import zenoh
 
@@ -36,7 +40,13 @@ def test_fuzz_zenoh_and_mavlink_against_running_bridge_and_companion(tmp_path):
     with running_team(tmp_path, text, relay=True) as team:
         team.wait(lambda: team.step() >= 4 and 1 in team.status, 120, "the team to run 4 steps")
         s = team.session  # type: ignore[attr-defined]
+        log_path = team.parts["companion1"].log_path
+        # a loaded machine can make a genuine message late before the fuzz starts (e.g. a step's radar after the
+        # step): counted and logged like any other drop. The baseline is taken where count and log agree
+        team.wait(lambda: _drop_lines(log_path.read_text()) == team.status[1].zenoh_rejected, 30,
+                  "the companion's log and drop count to agree before the fuzz")
         base_z = team.status[1].zenoh_rejected
+        base_log = _drop_lines(log_path.read_text())
         base_m = team.status[1].mavlink_rejected
         step0 = team.step()
         cases = fz.zenoh_cases(team.mission, rng, step0)
@@ -106,8 +116,9 @@ def test_fuzz_zenoh_and_mavlink_against_running_bridge_and_companion(tmp_path):
     assert mav_rej.get("wrong_target", 0) == len(mav_b["wrong_target"])
     assert mav_rej.get("bad_setpoint_value", 0) == len(mav_b["bad_setpoint_value"])
     assert mav_rej.get("garbage_bytes", 0) == sum(len(d) for d in mav_b["garbage_bytes"])
-    logged = log_text.count("dropped message on")
-    assert logged == want_companion, (logged, want_companion)
+    drops = [ln.split("dropped message on ", 1)[1][:160] for ln in log_text.splitlines() if "dropped message on" in ln]
+    logged = len(drops) - base_log
+    assert logged == want_companion, (logged, want_companion, drops)
     assert bridge_log.count("dropped message on") == want_bridge
     sent_z = len(cases) + len(first) + len(replays) + refused
     print(f"\nFIGURE fuzz: Zenoh sent {sent_z} (valid {len(first)}), rejected companion {got_z}/{want_companion} "
