@@ -33,8 +33,10 @@ endif
 demo: $(STAMP)
 	$(BIN)/trackjam sitl config/scenarios/demo.toml --out runs/demo --force
 
+# Two pytest workers, a test module per worker at a time: the integration tests spend most of their time waiting
+# on real processes, and each module binds its own ports, so two modules never clash
 test: $(STAMP) chromium
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -n 2 --dist loadfile
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache
