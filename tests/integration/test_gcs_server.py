@@ -6,8 +6,10 @@ connects to it, as it connects to every companion.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import json
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import aiohttp
@@ -24,6 +26,38 @@ M = "srvtest"
 def _status(t: float) -> bytes:
     return schema.encode(schema.Status(sender="4", time_pertaining=t, time_sent=t, mode="tracking", armed=True,
                                        autopilot_link_ok=True, position_enu=(1.0, 2.0, 3.0)))
+
+
+@contextlib.contextmanager
+def _agent_and_console(cfg: gcs_config.GcsConfig, zport: int) -> Iterator[None]:
+    """A Zenoh peer on `zport` publishing agent 4's 2 Hz status, and the console of `cfg` serving in a thread."""
+    import threading
+
+    from companion.zenoh_io import open_session
+
+    peer = open_session([f"tcp/127.0.0.1:{zport}"], [])
+    pub = peer.declare_publisher(schema.keys.status(M, 4))
+    loop = asyncio.new_event_loop()
+    stop = asyncio.Event()
+    server = threading.Thread(target=lambda: loop.run_until_complete(Console(cfg).serve(stop)), daemon=True)
+    server.start()
+    stop_pub = threading.Event()
+
+    def publish() -> None:
+        while not stop_pub.wait(0.5):
+            pub.put(_status(time.time()))
+
+    pt = threading.Thread(target=publish, daemon=True)
+    pt.start()
+    try:
+        yield
+    finally:
+        stop_pub.set()
+        pt.join()
+        loop.call_soon_threadsafe(stop.set)
+        server.join(10)
+        pub.undeclare()
+        peer.close()
 
 
 def test_console_http_api_auth_validation_and_commands(tmp_path: Path) -> None:
@@ -141,30 +175,12 @@ def test_console_http_api_auth_validation_and_commands(tmp_path: Path) -> None:
 
 def test_the_page_uses_the_token_from_its_address_and_shows_it(tmp_path: Path) -> None:
     """Real browser, token configured: the page takes the token from `#token=`, goes live and shows agent 4."""
-    import threading
-
     from playwright.sync_api import sync_playwright
-
-    from companion.zenoh_io import open_session
 
     port, zport = HTTP + 1, ZPORT + 1
     cfg = gcs_config.parse({"mission": M, "zenoh": {"connect": [f"tcp/127.0.0.1:{zport}"]},
                             "http": {"bind": f"127.0.0.1:{port}"}, "token": TOKEN}, tmp_path / "gcs.toml")
-    peer = open_session([f"tcp/127.0.0.1:{zport}"], [])
-    pub = peer.declare_publisher(schema.keys.status(M, 4))
-    loop = asyncio.new_event_loop()
-    stop = asyncio.Event()
-    server = threading.Thread(target=lambda: loop.run_until_complete(Console(cfg).serve(stop)), daemon=True)
-    server.start()
-    stop_pub = threading.Event()
-
-    def publish() -> None:  # the agent's 2 Hz status
-        while not stop_pub.wait(0.5):
-            pub.put(_status(time.time()))
-
-    pt = threading.Thread(target=publish, daemon=True)
-    pt.start()
-    try:
+    with _agent_and_console(cfg, zport):
         with sync_playwright() as pw:
             browser = pw.chromium.launch(executable_path="/usr/bin/chromium", args=[
                 "--no-sandbox", "--disable-background-networking", "--disable-gpu", "--disable-component-update",
@@ -187,22 +203,12 @@ def test_the_page_uses_the_token_from_its_address_and_shows_it(tmp_path: Path) -
             other.wait_for_timeout(1500)
             assert other.locator(".agent-card").count() == 0 and other.inner_text("#conn") != "live"
             browser.close()
-    finally:
-        stop_pub.set()
-        pt.join()
-        loop.call_soon_threadsafe(stop.set)
-        server.join(10)
-        pub.undeclare()
-        peer.close()
 
 
 def test_a_console_makes_a_token_by_default_and_gcs_status_goes_through_it(tmp_path: Path) -> None:
     """No token configured: the console makes one (owner-only file), refuses without it; `gcs status` uses it."""
     import subprocess
     import sys
-    import threading
-
-    from companion.zenoh_io import open_session
 
     port, zport = HTTP + 2, ZPORT + 2
     cfg_path = tmp_path / "gcs.toml"
@@ -215,24 +221,10 @@ def test_a_console_makes_a_token_by_default_and_gcs_status_goes_through_it(tmp_p
         return subprocess.run([sys.executable, "-m", "companion.cli.main", "gcs", "status", "--config", str(cfg_path),
                                "--listen", "1"], capture_output=True, text=True, cwd=root, timeout=60)
 
-    peer = open_session([f"tcp/127.0.0.1:{zport}"], [])
     nothing = status()  # nobody up: no console, nothing on Zenoh
     assert nothing.returncode == 1 and "(no agent heard)" not in nothing.stdout, nothing.stdout + nothing.stderr
     assert "listened 1 s" in nothing.stdout and "nothing heard from the team yet" in nothing.stdout
-    pub = peer.declare_publisher(schema.keys.status(M, 4))
-    loop = asyncio.new_event_loop()
-    stop = asyncio.Event()
-    server = threading.Thread(target=lambda: loop.run_until_complete(Console(cfg).serve(stop)), daemon=True)
-    server.start()
-    stop_pub = threading.Event()
-
-    def publish() -> None:  # the agent's 2 Hz status
-        while not stop_pub.wait(0.5):
-            pub.put(_status(time.time()))
-
-    pt = threading.Thread(target=publish, daemon=True)
-    pt.start()
-    try:
+    with _agent_and_console(cfg, zport):
         token_file = tmp_path / "gcs.token"
         for _ in range(100):  # the server thread binds and writes its token
             if token_file.exists():
@@ -258,41 +250,16 @@ def test_a_console_makes_a_token_by_default_and_gcs_status_goes_through_it(tmp_p
         assert f"from: console at http://127.0.0.1:{port}" in st.stdout
         rows = {line.split()[0]: line.split()[2] for line in st.stdout.splitlines() if line[:1].isdigit()}
         assert rows == {"4": "ok", "5": "unknown"}, st.stdout
-    finally:
-        stop_pub.set()
-        pt.join()
-        loop.call_soon_threadsafe(stop.set)
-        server.join(10)
-        pub.undeclare()
-        peer.close()
     assert not (tmp_path / "gcs.token").exists()  # removed at exit
 
 
 def test_a_replay_is_badged_offers_no_commands_and_the_timeline_scrubs_back(tmp_path: Path) -> None:
     """`gcs --replay`: REPLAY badge, no command buttons, POSTs refused; one snapshot a second to scrub back to."""
-    import threading
-
     from playwright.sync_api import sync_playwright
-
-    from companion.zenoh_io import open_session
 
     port, zport = HTTP + 3, ZPORT + 3
     cfg = gcs_config.parse({"mission": M, "zenoh": {"connect": [f"tcp/127.0.0.1:{zport}"]},
                             "http": {"bind": f"127.0.0.1:{port}"}, "token": TOKEN, "replay": True}, tmp_path / "g.toml")
-    peer = open_session([f"tcp/127.0.0.1:{zport}"], [])
-    pub = peer.declare_publisher(schema.keys.status(M, 4))
-    loop = asyncio.new_event_loop()
-    stop = asyncio.Event()
-    server = threading.Thread(target=lambda: loop.run_until_complete(Console(cfg).serve(stop)), daemon=True)
-    server.start()
-    stop_pub = threading.Event()
-
-    def publish() -> None:  # the recorded agent's 2 Hz status, as `trackjam replay` re-publishes it
-        while not stop_pub.wait(0.5):
-            pub.put(_status(time.time()))
-
-    pt = threading.Thread(target=publish, daemon=True)
-    pt.start()
     base = f"http://127.0.0.1:{port}"
     auth = {"Authorization": f"Bearer {TOKEN}"}
 
@@ -320,7 +287,7 @@ def test_a_replay_is_badged_offers_no_commands_and_the_timeline_scrubs_back(tmp_
             async with http.get(base + "/api/history") as r:
                 assert r.status == 401
 
-    try:
+    with _agent_and_console(cfg, zport):
         asyncio.run(http_checks())
         with sync_playwright() as pw:
             browser = pw.chromium.launch(executable_path="/usr/bin/chromium", args=[
@@ -341,10 +308,3 @@ def test_a_replay_is_badged_offers_no_commands_and_the_timeline_scrubs_back(tmp_
             page.click("#go-live")
             page.wait_for_selector('#banner[data-kind="replay"]', timeout=5_000)
             browser.close()
-    finally:
-        stop_pub.set()
-        pt.join()
-        loop.call_soon_threadsafe(stop.set)
-        server.join(10)
-        pub.undeclare()
-        peer.close()
