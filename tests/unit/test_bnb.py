@@ -211,3 +211,24 @@ def test_shifted_controls() -> None:
     c = np.arange(15.0).reshape(5, 3)
     np.testing.assert_array_equal(shifted_controls(c, 5), np.vstack([c[1:], c[-1:]]))
     assert shifted_controls(None, 5) is None and shifted_controls(c, 4) is None
+
+
+def test_partitioned_children_keep_the_optimum_and_cut_nodes(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Children that partition the options' regions (bnb.PARTITION) and are solved when made (bnb.EAGER)
+    return the same optimum as overlapping, lazily bounded children, in no more nodes over a round."""
+    from companion.core.planning.backends import bnb
+
+    rounds = _round(11, 9, 5, "clustered", 0, 1.0)
+    plain, split = [], []
+    for problem, _ in rounds:
+        dq = p3_disjunctive(problem)
+        with monkeypatch.context() as m:
+            m.setattr(bnb, "PARTITION", False)
+            m.setattr(bnb, "EAGER", False)
+            plain.append(bnb.branch_and_bound(dq))
+        split.append(bnb.branch_and_bound(dq))
+    for a, b in zip(plain, split):
+        assert a.status == b.status
+        if a.status == "optimal":
+            assert _rel(a.objective, b.objective) < 1e-9
+    assert sum(r.nodes for r in split) < sum(r.nodes for r in plain)

@@ -18,11 +18,13 @@ sees them.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import NDArray
 
-from companion.core.planning.miqp import MIQPBuilder
+if TYPE_CHECKING:  # the MIQP builder only for annotations: the disjunctive path (bnb) never loads it
+    from companion.core.planning.miqp import MIQPBuilder
 
 Array = NDArray[np.float64]
 Index = NDArray[np.intp]

@@ -10,7 +10,7 @@ from __future__ import annotations
 import time
 from collections.abc import Mapping
 from dataclasses import replace
-from typing import Protocol
+from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
@@ -20,8 +20,10 @@ from companion.core.planning import verify
 from companion.core.planning.backends import DEFAULT_BACKEND, backend_form, get_backend
 from companion.core.planning.disjunctions import reachable_position_box
 from companion.core.planning.disjunctive import ClaimKey, DisjunctiveQP, chosen_costs
-from companion.core.planning.miqp import MIQP, MIQPLayout
 from companion.core.planning.result import PlanResult
+
+if TYPE_CHECKING:  # the MIQP form: its modules load with the MIQP backends' path
+    from companion.core.planning.miqp import MIQP, MIQPLayout
 
 Array = NDArray[np.float64]
 

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import NDArray
@@ -25,10 +26,11 @@ from companion.core.planning import verify
 from companion.core.planning.condensed import (
     area_rows, obstacle_disjunctions, segment_disjunctions, separation_disjunctions,
 )
-from companion.core.planning.disjunctions import Affine3, forbid_segment_inside, penalise_inside
 from companion.core.planning.disjunctive import Disjunction
-from companion.core.planning.miqp import MIQPBuilder
-from companion.core.planning.trajectory import TrajectoryVars
+
+if TYPE_CHECKING:  # the MIQP form's types: loaded by the MIQP backends' path only
+    from companion.core.planning.miqp import MIQPBuilder
+    from companion.core.planning.trajectory import TrajectoryVars
 
 Array = NDArray[np.float64]
 
@@ -89,6 +91,8 @@ def disjunctive_parts(h: HardSet, a: Array, G: Array, p_lo: Array, p_hi: Array, 
 
 def add_to_miqp(b: MIQPBuilder, traj: TrajectoryVars, h: HardSet, eps: float) -> None:
     """The same constraints in the big-M MIQP form."""
+    from companion.core.planning.disjunctions import Affine3, forbid_segment_inside, penalise_inside
+
     T = traj.states.shape[0]
     for k in range(T):
         idx = traj.states[k, 0:3]

@@ -31,6 +31,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, replace
+from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import NDArray
@@ -41,16 +42,16 @@ from companion.core.planning import hard, verify
 from companion.core.planning.backends import DEFAULT_BACKEND
 from companion.core.planning.condensed import box_ranges, position_maps, speed_rows
 from companion.core.planning.dispatch import solve
-from companion.core.planning.disjunctions import (
-    DEFAULT_MARGIN_M, Affine3, penalise_inside, reachable_position_box, reward_inside,
-)
+from companion.core.planning.disjunctions import DEFAULT_MARGIN_M, reachable_position_box
 from companion.core.planning.disjunctive import ClaimKey, Disjunction, DisjunctiveQP, Option, slack_form
 from companion.core.planning.hard import (
     DEFAULT_MIN_SEPARATION_M, DEFAULT_OBSTACLE_INFLATION_M, HardSet, check_hard_fields as _check_hard_fields, hard_set,
 )
-from companion.core.planning.miqp import MIQP, MIQPBuilder, MIQPLayout
 from companion.core.planning.result import PlanResult
-from companion.core.planning.trajectory import TrajectoryVars, add_trajectory
+
+if TYPE_CHECKING:  # the MIQP form (SCIP, Gurobi) is built on demand: `trackjam plan` with bnb never loads it
+    from companion.core.planning.miqp import MIQP, MIQPLayout
+    from companion.core.planning.trajectory import TrajectoryVars
 
 Array = NDArray[np.float64]
 
@@ -154,6 +155,8 @@ class P3Problem:
         return 3 * self.horizon if self.area_lo is not None and self.area_hi is not None else 0
 
     def miqp_form(self) -> tuple[MIQP, MIQPLayout]:
+        from companion.core.planning.miqp import MIQPLayout
+
         miqp, layout = build_p3(self)
         claims: dict[tuple[str, int, int | None], tuple[int, float]] = {
             ClaimKey("detection", tau, None): (i, -self.weights.w1) for tau, i in layout.detection.items()}
@@ -199,6 +202,10 @@ class P3Layout:
 
 def build_p3(problem: P3Problem) -> tuple[MIQP, P3Layout]:
     """Formulate P3 as a solver-neutral MIQP; raises InfeasibleBounds if no plan can meet the speed bound."""
+    from companion.core.planning.disjunctions import Affine3, penalise_inside, reward_inside
+    from companion.core.planning.miqp import MIQPBuilder
+    from companion.core.planning.trajectory import add_trajectory
+
     b = MIQPBuilder()
     T = problem.horizon
     w = problem.weights

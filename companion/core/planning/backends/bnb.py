@@ -16,6 +16,15 @@ unless a cost-free disjunction (an obstacle) is violated. Nodes are expanded
 best-first, so the first leaf popped is optimal; branching is on the violated
 disjunction with the largest cost (cost-free ones first), one child per option.
 
+The children partition the plans instead of overlapping: with the options in (cost, index) order,
+child k also requires every earlier one-row option to fail (its row reversed, a half-space), so
+"pay" for interference keeps the position inside the peer's polytope (every face reversed) and face
+l keeps faces before it failing. A plan lies in the child of its cheapest holding option, whose cost
+it scores, so the bound stays valid and no plan is searched twice (the 12 face options of a
+polytope overlap widely). A child's QP is solved when the child is made (pruned at once if its
+bound reaches the incumbent, priced as an incumbent otherwise) unless the parent's optimum already
+keeps the child's rows, which leaves it optimal.
+
 The node QP (n variables, a few dozen rows) is solved by DAQP's dual
 active-set method, warm-started from its parent's active set (`dual_start`:
 a child's rows extend its parent's); its Hessian may be only PSD (P3 with
@@ -44,6 +53,10 @@ _INF = 1e30
 QP_PRIMAL_TOL = 1e-9
 HOLD_TOL = 1e-7  # metres: a row within this of holding at a node solution counts as holding
 _OK_FLAGS = (1, 2, 4)
+#: children of a disjunction partition its options' regions (each takes "the earlier one-row options fail")
+PARTITION = True
+#: a child's QP is solved (and its plan priced) when it is created, not when it is popped
+EAGER = True
 
 
 @dataclass
@@ -80,11 +93,18 @@ class _QP:
         self.rows_of: dict[tuple[int, int], Array] = {}
         at = m0
         for i, d in enumerate(dq.disjunctions):
-            for k, o in enumerate(d.options):
-                if o.b.size:
-                    blocks.append(o.A); ub.append(o.b); lb.append(np.full(o.b.size, -_INF))
-                    self.rows_of[(i, k)] = np.arange(at, at + o.b.size, dtype=np.intp)
-                    at += o.b.size
+            single: list[int] = []  # one-row options before this one in (cost, index) order: their rows fail here
+            for k in sorted(range(len(d.options)), key=lambda j: (d.options[j].cost, j)):
+                o = d.options[k]
+                A = [o.A] + ([-d.options[j].A for j in single] if PARTITION else [])
+                b = [o.b] + ([-d.options[j].b for j in single] if PARTITION else [])
+                m = sum(x.size for x in b)
+                if m:
+                    blocks += A; ub += b; lb.append(np.full(m, -_INF))
+                    self.rows_of[(i, k)] = np.arange(at, at + m, dtype=np.intp)
+                    at += m
+                if o.b.size == 1:
+                    single.append(k)
         self.R = np.ascontiguousarray(np.vstack(blocks)) if at else np.zeros((0, self.n))
         self.hi = np.minimum(np.concatenate(ub), _INF) if ub else np.zeros(0)
         self.lo = np.maximum(np.concatenate(lb), -_INF) if lb else np.zeros(0)
@@ -188,9 +208,8 @@ def _search(
 ) -> BnbResult:
     """Exact best-first search; `abs_tol` (relative to max(1, |objective|)) is the proof tolerance.
 
-    Children are bounded lazily: a child inherits its parent's QP value (a valid
-    lower bound, its rows only shrink the feasible set) and its own QP is solved
-    only when it reaches the top of the queue.
+    A child inherits its parent's QP value (a valid lower bound, its rows only shrink the feasible
+    set) until its own QP is solved (`EAGER`: when it is made; else when it reaches the top of the queue).
     """
     t0 = clock()
     qp = _QP(dq)
@@ -240,7 +259,7 @@ def _search(
                 continue
             fixed = dict(node.fixed)
             fixed[worst] = k
-            if o.b.size == 0:
+            if (worst, k) not in qp.rows_of:
                 children.append(_Node(node.qp_value + base, -seq, fixed, node.rows, base, node.U, node.qp_value, True,
                                       node.dual))
             else:
@@ -253,6 +272,13 @@ def _search(
         return value, ([] if worst < 0 else branch(node, worst, np.inf))
 
     def evaluate(node: _Node) -> bool:
+        if node.rows:
+            new = qp.rows_of[node.rows[-1]]
+            if np.all(qp.R[new] @ node.U <= qp.hi[new]):  # the parent's optimum keeps the new rows: still optimal
+                node.evaluated = True
+                if node.dual is not None:
+                    node.dual = np.concatenate([node.dual, np.zeros(new.size)])
+                return True
         sol = qp.solve(node.rows, node.dual)
         if sol is None:
             return False
@@ -295,6 +321,15 @@ def _search(
             cut = cutoff()
         if worst >= 0:
             for child in branch(node, worst, cut):
+                if EAGER and not child.evaluated and (qp_limit is None or qp.calls < qp_limit):
+                    if not evaluate(child) or child.bound >= cut:
+                        continue
+                    cval, _ = price(child)
+                    if cval < best_val:
+                        best_val, best_U = cval, child.U
+                        cut = cutoff()
+                        if child.bound >= cut:
+                            continue
                 heapq.heappush(heap, child)
     if timed_out and best_U is None:
         # Anytime without an incumbent (a hard disjunction unresolved): dive greedily from the best open node.
