@@ -232,3 +232,35 @@ def test_partitioned_children_keep_the_optimum_and_cut_nodes(monkeypatch: pytest
         if a.status == "optimal":
             assert _rel(a.objective, b.objective) < 1e-9
     assert sum(r.nodes for r in split) < sum(r.nodes for r in plain)
+
+
+class _ZohModel:
+    """A point mass discretised with a zero-order hold (Γ moves the position too), for the condensed maps."""
+
+    def __init__(self, dt: float, eta: float, mass: float) -> None:
+        a = 1.0 - eta
+        self.Phi = np.block([[np.eye(3), dt * np.eye(3)], [np.zeros((3, 3)), a * np.eye(3)]])
+        self.Gamma = np.vstack([0.5 * dt * dt / mass * np.eye(3), dt / mass * np.eye(3)])
+
+    def rollout(self, x0: np.ndarray, controls: np.ndarray) -> np.ndarray:
+        out, x = [], np.asarray(x0, float)
+        for u in controls:
+            x = self.Phi @ x + self.Gamma @ u
+            out.append(x)
+        return np.array(out)
+
+
+def test_condensed_maps_and_reachable_box_follow_the_models_phi_gamma(rng: np.random.Generator) -> None:
+    from companion.core.planning.condensed import position_maps
+    from companion.core.planning.disjunctions import reachable_position_box
+
+    model = _ZohModel(0.5, 0.3, 2.0)
+    s0 = rng.normal(size=6)
+    a, G, c, V = position_maps(model, s0, 6)  # type: ignore[arg-type]
+    p_lo, p_hi, _, _ = reachable_position_box(s0, 6, model, 50.0, 1.5)  # type: ignore[arg-type]
+    for _ in range(20):
+        U = rng.uniform(-1.5, 1.5, size=(6, 3))
+        states = model.rollout(s0, U)
+        np.testing.assert_allclose(a + G @ U.ravel(), states[:, 0:3], atol=1e-12)
+        np.testing.assert_allclose(c + V @ U.ravel(), states[:, 3:6], atol=1e-12)
+        assert np.all(states[:, 0:3] >= p_lo - 1e-9) and np.all(states[:, 0:3] <= p_hi + 1e-9)

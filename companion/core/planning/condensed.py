@@ -24,22 +24,20 @@ Halfspaces = tuple[Array, Array]
 def position_maps(model: PointMassModel, s0: Array, horizon: int) -> tuple[Array, Array, Array, Array]:
     """p_{k+1} = a_k + G_k U and v_{k+1} = c_k + V_k U for U = [u_0; …; u_{T−1}] (3T).
 
-    Every axis has the same scalar response (eq. PhiGamma): the velocity at step
-    k+1 takes γ φ^{k−j} of u_j (k ≥ j), and p_{k+1} = p_k + Δt v_k.
+    Read from the model's own Φ and Γ (eq. PhiGamma, whichever discretisation the model uses):
+    x_{k+1} = Φ x_k + Γ u_k, so x_{k+1} takes Φ^{k−j} Γ of u_j (j ≤ k); the free response is the
+    model's rollout with zero input.
     """
     T, n = horizon, 3 * horizon
-    k = np.arange(T)
-    lag = k[:, None] - k[None, :]
-    vel = np.where(lag >= 0, model.gamma * model.phi ** np.maximum(lag, 0), 0.0)  # (T, T)
-    pos = np.zeros((T, T))
-    pos[1:] = model.dt * np.cumsum(vel[:-1], axis=0)
+    Phi, Gamma = np.asarray(model.Phi, float), np.asarray(model.Gamma, float)
+    S = np.zeros((T, 6, n))
+    blk = Gamma.copy()  # Φ^{k−j} Γ for lag k − j = 0, 1, …
+    for lag in range(T):
+        for j in range(T - lag):
+            S[j + lag, :, 3 * j:3 * j + 3] = blk
+        blk = Phi @ blk
     zero = model.rollout(s0, np.zeros((T, 3)))
-    G = np.zeros((T, 3, n))
-    V = np.zeros((T, 3, n))
-    for ax in range(3):
-        G[:, ax, ax::3] = pos
-        V[:, ax, ax::3] = vel
-    return zero[:, 0:3], G, zero[:, 3:6], V
+    return zero[:, 0:3], np.ascontiguousarray(S[:, 0:3]), zero[:, 3:6], np.ascontiguousarray(S[:, 3:6])
 
 
 def speed_rows(c: Array, V: Array, v_max: float) -> tuple[Array, Array, Array]:

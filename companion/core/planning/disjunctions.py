@@ -24,6 +24,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 if TYPE_CHECKING:  # the MIQP builder only for annotations: the disjunctive path (bnb) never loads it
+    from companion.core.models import PointMassModel
     from companion.core.planning.miqp import MIQPBuilder
 
 Array = NDArray[np.float64]
@@ -54,25 +55,25 @@ class Affine3:
 
 
 def reachable_position_box(
-    s0: Array, horizon: int, dt: float, phi: float, gamma: float, v_max: float, u_max: float
+    s0: Array, horizon: int, model: "PointMassModel", v_max: float, u_max: float
 ) -> tuple[Array, Array, Array, Array]:
-    """Outer boxes of positions and velocities at steps 1..T by interval propagation.
+    """Outer boxes of positions and velocities at steps 1..T by interval propagation of the model's
+    own Φ and Γ (x_{k+1} = Φ x_k + Γ u_k, |u| ≤ u_max, whichever discretisation the model uses).
 
     Returns (p_lo, p_hi, v_lo, v_hi), each (T, 3). Velocities are clipped to
     ±v_max; an empty velocity interval means no plan can meet the speed bound.
     """
     s0 = np.asarray(s0, float)
-    p_lo = np.empty((horizon, 3)); p_hi = np.empty((horizon, 3))
-    v_lo = np.empty((horizon, 3)); v_hi = np.empty((horizon, 3))
-    plo, phi_ = s0[0:3].copy(), s0[0:3].copy()
-    vlo, vhi = s0[3:6].copy(), s0[3:6].copy()
+    Phi, Gamma = np.asarray(model.Phi, float), np.asarray(model.Gamma, float)
+    Pp, Pn = np.maximum(Phi, 0.0), np.minimum(Phi, 0.0)
+    g = np.abs(Gamma).sum(axis=1) * u_max  # the input's reach on each state row
+    out = np.empty((4, horizon, 3))
+    lo, hi = s0.copy(), s0.copy()
     for k in range(horizon):
-        plo, phi_ = plo + dt * vlo, phi_ + dt * vhi
-        nvlo = np.maximum(-v_max, phi * vlo - gamma * u_max)
-        nvhi = np.minimum(v_max, phi * vhi + gamma * u_max)
-        vlo, vhi = nvlo, nvhi
-        p_lo[k], p_hi[k], v_lo[k], v_hi[k] = plo, phi_, vlo, vhi
-    return p_lo, p_hi, v_lo, v_hi
+        lo, hi = Pp @ lo + Pn @ hi - g, Pp @ hi + Pn @ lo + g
+        lo[3:6], hi[3:6] = np.maximum(lo[3:6], -v_max), np.minimum(hi[3:6], v_max)
+        out[:, k] = lo[0:3], hi[0:3], lo[3:6], hi[3:6]
+    return out[0], out[1], out[2], out[3]
 
 
 def reward_inside(
