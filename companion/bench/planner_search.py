@@ -1,0 +1,107 @@
+"""The search's fixed instance set: node counts, QPs and times of `bnb` on seeded P3 rounds.
+
+    python -m companion.bench.planner_search [--only c9T5tp,c7T10] [--json out.json]
+    python -m companion.bench.planner_search --write tests/data/search_instances.json   # redraw the set
+
+Five groups, each one sequential round (or two) of the bench's clustered scenarios (`instances`), the
+peers' plans from the companion's budgeted solve (`qp_limit` 60), so every instance is one a drone
+meets: `c9T5w1` (9 agents, T = 5, w = 1, the target's own goal; 2 rounds), `c9T5w1071` (w = 10, 7, 1),
+`c3T10`, `c7T10` (T = 10, the target's goal) and `c9T5tp` (9 agents, T = 5, every goal the target's last
+predicted position, the companion's default `[planner] agent_goal`; 2 rounds). Each instance is solved
+by `branch_and_bound` on its disjunctive form under a time limit (3 s at T = 5, 5 s at T = 10), under
+the companion's QP budget (60) and under its 9-agent time slot (94 ms). Node and QP counts do not
+depend on the machine except where the time limit ends the search.
+
+The set is stored (`tests/data/search_instances.json`, the `trackjam plan` format) so that every
+version of the search is measured on the same instances: redrawing it solves the peers' plans
+with the version at hand.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from companion.bench.instances import constant_velocity_plan, make_scenario
+from companion.core.planning.backends.bnb import branch_and_bound
+from companion.core.planning.p3 import P3Problem, Weights, solve_p3
+from companion.instances import problem_from_json, problem_to_instance
+
+STORED = Path(__file__).resolve().parents[2] / "tests" / "data" / "search_instances.json"
+
+#: name -> (seed, agents, T, weights, rounds, goal at the target's last predicted position, time limit s)
+GROUPS: dict[str, tuple[int, int, int, Weights, int, bool, float]] = {
+    "c9T5w1": (11, 9, 5, Weights(), 2, False, 3.0),
+    "c9T5w1071": (12, 9, 5, Weights(10, 7, 1), 1, False, 3.0),
+    "c3T10": (13, 3, 10, Weights(), 1, False, 5.0),
+    "c7T10": (14, 7, 10, Weights(), 1, False, 5.0),
+    "c9T5tp": (21, 9, 5, Weights(), 2, True, 3.0),
+}
+QP_BUDGET, SLOT_S = 60, 0.094
+
+
+def group_instances(name: str) -> list[P3Problem]:
+    seed, n, T, w, rounds, to_prediction, _ = GROUPS[name]
+    rng = np.random.default_rng(seed)
+    out: list[P3Problem] = []
+    for _ in range(rounds):
+        sc = make_scenario(rng, n, T, "clustered", 0, w)
+        goal = np.asarray(sc.target_prediction[-1], float) if to_prediction else sc.goal
+        plans = {k + 1: constant_velocity_plan(s, T) for k, s in enumerate(sc.agent_states)}
+        for k in range(n):
+            p = replace(sc.p3(k, {i: q for i, q in plans.items() if i != k + 1}), goal=goal)
+            r = solve_p3(p, qp_limit=QP_BUDGET)
+            if r.usable and r.positions is not None:
+                plans[k + 1] = r.positions
+            out.append(p)
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--only", default=",".join(GROUPS), help="comma-separated group names")
+    ap.add_argument("--json", default=None, help="also write the per-instance rows here")
+    ap.add_argument("--instances", default=str(STORED), help="the stored set (default: %(default)s)")
+    ap.add_argument("--write", default=None, help="draw the set afresh and write it here, then stop")
+    args = ap.parse_args(argv)
+    names = [g for g in args.only.split(",") if g]
+    bad = [g for g in names if g not in GROUPS]
+    if bad:
+        raise SystemExit(f"unknown group {bad[0]!r}; choose from {sorted(GROUPS)}")
+    if args.write:
+        with open(args.write, "w", encoding="utf-8") as fh:
+            json.dump({g: [problem_to_instance(p) for p in group_instances(g)] for g in names}, fh, separators=(",", ":"))
+        return 0
+    with open(args.instances, encoding="utf-8") as fh:
+        stored = json.load(fh)
+    rows = []
+    print(f"{'group':>10} {'n':>3} {'optimal':>8} {'nodes med':>9} {'nodes':>7} {'QPs':>8} {'t med s':>8} {'t sum s':>8} "
+          f"{'opt@60QP':>8} {'opt@94ms':>8}")
+    for g in names:
+        got = []
+        for i, p in enumerate(problem_from_json(raw) for raw in stored[g]):
+            dq = p.disjunctive_form()
+            t0 = time.perf_counter()
+            r = branch_and_bound(dq, time_limit=GROUPS[g][6])
+            dt = time.perf_counter() - t0
+            budget = branch_and_bound(dq, qp_limit=QP_BUDGET)
+            slot = branch_and_bound(dq, time_limit=SLOT_S)
+            got.append(dict(group=g, i=i, status=r.status, nodes=r.nodes, qps=r.qps, t=dt, objective=r.objective,
+                            bound=r.bound, budget=budget.status, slot=slot.status))
+        rows += got
+        print(f"{g:>10} {len(got):>3} {sum(x['status'] == 'optimal' for x in got):>8} "
+              f"{np.median([x['nodes'] for x in got]):>9.0f} {sum(x['nodes'] for x in got):>7} "
+              f"{sum(x['qps'] for x in got):>8} {np.median([x['t'] for x in got]):>8.3f} {sum(x['t'] for x in got):>8.2f} "
+              f"{sum(x['budget'] == 'optimal' for x in got):>8} {sum(x['slot'] == 'optimal' for x in got):>8}")
+    if args.json:
+        with open(args.json, "w", encoding="utf-8") as fh:
+            json.dump(rows, fh, indent=1)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
