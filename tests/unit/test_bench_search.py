@@ -1,0 +1,26 @@
+"""`python -m companion.bench.planner_search` solves the stored instance set and reports the search's work."""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def test_search_bench_proves_the_stored_T10_group(tmp_path: Path) -> None:
+    out_json = tmp_path / "rows.json"
+    out = subprocess.run([sys.executable, "-m", "companion.bench.planner_search", "--only", "c3T10", "--json",
+                          str(out_json)], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    rows = json.loads(out_json.read_text())
+    assert [r["i"] for r in rows] == [0, 1, 2] and all(r["status"] == "optimal" for r in rows), out.stdout
+    assert all(r["nodes"] >= 1 and r["qps"] >= 1 for r in rows)
+    assert "c3T10" in out.stdout
+
+
+def test_search_bench_names_an_unknown_group() -> None:
+    out = subprocess.run([sys.executable, "-m", "companion.bench.planner_search", "--only", "nope"], cwd=ROOT,
+                         capture_output=True, text=True, timeout=60)
+    assert out.returncode != 0 and "unknown group 'nope'" in out.stderr
