@@ -264,3 +264,19 @@ def test_condensed_maps_and_reachable_box_follow_the_models_phi_gamma(rng: np.ra
         np.testing.assert_allclose(a + G @ U.ravel(), states[:, 0:3], atol=1e-12)
         np.testing.assert_allclose(c + V @ U.ravel(), states[:, 3:6], atol=1e-12)
         assert np.all(states[:, 0:3] >= p_lo - 1e-9) and np.all(states[:, 0:3] <= p_hi + 1e-9)
+
+
+def test_a_budgeted_search_without_a_hint_dives_to_a_plan() -> None:
+    """Instance 16 of the stored companion-like group: best-first alone ends 60 QPs without an incumbent;
+    the first dive (bnb.DIVE) gives one within the budget."""
+    import json
+    from pathlib import Path
+
+    from companion.core.planning.backends import bnb
+    from companion.instances import problem_from_json
+
+    stored = json.loads((Path(__file__).resolve().parents[1] / "data" / "search_instances.json").read_text())
+    dq = p3_disjunctive(problem_from_json(stored["c9T5tp"][16]))
+    res = bnb.branch_and_bound(dq, qp_limit=60)
+    assert res.U is not None and res.objective is not None and np.isfinite(res.objective)
+    assert res.qps <= 61

@@ -23,7 +23,9 @@ l keeps faces before it failing. A plan lies in the child of its cheapest holdin
 it scores, so the bound stays valid and no plan is searched twice (the 12 face options of a
 polytope overlap widely). A child's QP is solved when the child is made (pruned at once if its
 bound reaches the incumbent, priced as an incumbent otherwise) unless the parent's optimum already
-keeps the child's rows, which leaves it optimal.
+keeps the child's rows, which leaves it optimal. Without an incumbent (no usable hint) the search
+first dives depth first for one (`DIVE`), each level taking the option the parent's solution
+violates least: under a QP budget the drone then always has a plan to fly.
 
 The node QP (n variables, a few dozen rows) is solved by DAQP's dual
 active-set method, warm-started from its parent's active set (`dual_start`:
@@ -57,6 +59,9 @@ _OK_FLAGS = (1, 2, 4)
 PARTITION = True
 #: a child's QP is solved (and its plan priced) when it is created, not when it is popped
 EAGER = True
+#: without an incumbent, dive depth first for one (at most DIVE_QPS node QPs) before the best-first search
+DIVE = True
+DIVE_QPS = 40
 
 
 @dataclass
@@ -286,6 +291,40 @@ def _search(
         node.bound = sol[1] + node.base
         node.evaluated = True
         return True
+
+    def dive(start: _Node, cap: int) -> tuple[float, Array, int] | None:
+        """Depth first from `start` to the first feasible plan, each level taking the option its parent's
+        solution violates least (backtracking on infeasible QPs), at most `cap` QPs: a first incumbent."""
+        used0, seen = qp.calls, 0
+        stack = [start]
+        while stack and qp.calls - used0 < cap:
+            if time_limit is not None and clock() - t0 > time_limit:
+                break
+            node = stack.pop()
+            if not node.evaluated and not evaluate(node):
+                continue
+            seen += 1
+            value, worst = price(node)
+            if np.isfinite(value):
+                return value, node.U, seen
+            if worst < 0:
+                continue
+
+            def violation(c: _Node) -> float:
+                if c.rows == node.rows:
+                    return 0.0
+                r = qp.rows_of[c.rows[-1]]
+                return float(np.max(qp.R[r] @ node.U - qp.hi[r]))
+
+            stack.extend(sorted(branch(node, worst, np.inf), key=violation, reverse=True))
+        return None
+
+    if best_U is None and DIVE:
+        cap = DIVE_QPS if qp_limit is None else min(DIVE_QPS, max(qp_limit - qp.calls, 0))
+        found = dive(heap[0], cap)
+        if found is not None:
+            best_val, best_U = found[0], found[1]
+            nodes += found[2]
 
     timed_out = False
     why = "time limit"
