@@ -95,26 +95,48 @@ class _QP:
         self.calls = 0
         m0 = dq.A0.shape[0]
         blocks, ub, lb = [dq.A0], [dq.hi0], [dq.lo0]
-        self.rows_of: dict[tuple[int, int], Array] = {}
+        # (disjunction, option) -> (its own rows' indices, indices of the reversed rows of the one-row options
+        # before it in (cost, index) order); the index array a child's QP gathers is made on first use
+        self._parts: dict[tuple[int, int], tuple[range, tuple[int, ...]]] = {}
+        self._rows: dict[tuple[int, int], Array] = {}
         at = m0
         for i, d in enumerate(dq.disjunctions):
-            single: list[int] = []  # one-row options before this one in (cost, index) order: their rows fail here
-            for k in sorted(range(len(d.options)), key=lambda j: (d.options[j].cost, j)):
-                o = d.options[k]
-                A = [o.A] + ([-d.options[j].A for j in single] if PARTITION else [])
-                b = [o.b] + ([-d.options[j].b for j in single] if PARTITION else [])
-                m = sum(x.size for x in b)
-                if m:
-                    blocks += A; ub += b; lb.append(np.full(m, -_INF))
-                    self.rows_of[(i, k)] = np.arange(at, at + m, dtype=np.intp)
-                    at += m
-                if o.b.size == 1:
-                    single.append(k)
+            own: dict[int, range] = {}
+            for k, o in enumerate(d.options):
+                if o.b.size:
+                    blocks.append(o.A); ub.append(o.b)
+                    own[k] = range(at, at + o.b.size)
+                    at += o.b.size
+            order = sorted(range(len(d.options)), key=lambda j: (d.options[j].cost, j))
+            single = [k for k in order if d.options[k].b.size == 1] if PARTITION else []
+            failed: dict[int, int] = {}
+            for k in single:
+                blocks.append(-d.options[k].A); ub.append(-d.options[k].b)
+                failed[k] = at
+                at += 1
+            before: tuple[int, ...] = ()
+            for k in order:
+                if k in own or before:
+                    self._parts[(i, k)] = (own.get(k, range(0)), before)
+                if k in failed:
+                    before = before + (failed[k],)
+        lb.append(np.full(at - m0, -_INF))
         self.R = np.ascontiguousarray(np.vstack(blocks)) if at else np.zeros((0, self.n))
         self.hi = np.minimum(np.concatenate(ub), _INF) if ub else np.zeros(0)
         self.lo = np.maximum(np.concatenate(lb), -_INF) if lb else np.zeros(0)
         self.u_ub, self.u_lb = np.minimum(dq.u_ub, _INF), np.maximum(dq.u_lb, -_INF)
         self.base = np.arange(m0, dtype=np.intp)
+
+    def has_rows(self, key: tuple[int, int]) -> bool:
+        return key in self._parts
+
+    def rows_of(self, key: tuple[int, int]) -> Array:
+        """Row indices of option `key` in its child: its own rows, then the earlier one-row options reversed."""
+        idx = self._rows.get(key)
+        if idx is None:
+            own, before = self._parts[key]
+            idx = self._rows[key] = np.array(list(own) + list(before), dtype=np.intp)
+        return idx
 
     def solve(self, keys: tuple[tuple[int, int], ...], dual: Array | None = None) -> tuple[Array, float, Array] | None:
         """The QP with the rows of the options `keys` added to the base rows: (U, value, multipliers).
@@ -123,7 +145,7 @@ class _QP:
         start: DAQP starts from that active set, and a child adds a row or two to its parent's.
         """
         dq = self.dq
-        idx = np.concatenate([self.base] + [self.rows_of[k] for k in keys]) if keys else self.base
+        idx = np.concatenate([self.base] + [self.rows_of(k) for k in keys]) if keys else self.base
         A, hi, lo = self.R[idx], self.hi[idx], self.lo[idx]
         bu = np.concatenate([self.u_ub, hi])
         bl = np.concatenate([self.u_lb, lo])
@@ -264,7 +286,7 @@ def _search(
                 continue
             fixed = dict(node.fixed)
             fixed[worst] = k
-            if (worst, k) not in qp.rows_of:
+            if not qp.has_rows((worst, k)):
                 children.append(_Node(node.qp_value + base, -seq, fixed, node.rows, base, node.U, node.qp_value, True,
                                       node.dual))
             else:
@@ -278,7 +300,7 @@ def _search(
 
     def evaluate(node: _Node) -> bool:
         if node.rows:
-            new = qp.rows_of[node.rows[-1]]
+            new = qp.rows_of(node.rows[-1])
             if np.all(qp.R[new] @ node.U <= qp.hi[new]):  # the parent's optimum keeps the new rows: still optimal
                 node.evaluated = True
                 if node.dual is not None:
@@ -313,7 +335,7 @@ def _search(
             def violation(c: _Node) -> float:
                 if c.rows == node.rows:
                     return 0.0
-                r = qp.rows_of[c.rows[-1]]
+                r = qp.rows_of(c.rows[-1])
                 return float(np.max(qp.R[r] @ node.U - qp.hi[r]))
 
             stack.extend(sorted(branch(node, worst, np.inf), key=violation, reverse=True))
