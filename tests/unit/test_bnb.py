@@ -211,3 +211,72 @@ def test_shifted_controls() -> None:
     c = np.arange(15.0).reshape(5, 3)
     np.testing.assert_array_equal(shifted_controls(c, 5), np.vstack([c[1:], c[-1:]]))
     assert shifted_controls(None, 5) is None and shifted_controls(c, 4) is None
+
+
+def test_partitioned_children_keep_the_optimum_and_cut_nodes(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Children that partition the options' regions (bnb.PARTITION) and are solved when made (bnb.EAGER)
+    return the same optimum as overlapping, lazily bounded children, in no more nodes over a round."""
+    from companion.core.planning.backends import bnb
+
+    rounds = _round(11, 9, 5, "clustered", 0, 1.0)
+    plain, split = [], []
+    for problem, _ in rounds:
+        dq = p3_disjunctive(problem)
+        with monkeypatch.context() as m:
+            m.setattr(bnb, "PARTITION", False)
+            m.setattr(bnb, "EAGER", False)
+            plain.append(bnb.branch_and_bound(dq))
+        split.append(bnb.branch_and_bound(dq))
+    for a, b in zip(plain, split):
+        assert a.status == b.status
+        if a.status == "optimal":
+            assert _rel(a.objective, b.objective) < 1e-9
+    assert sum(r.nodes for r in split) < sum(r.nodes for r in plain)
+
+
+class _ZohModel:
+    """A point mass discretised with a zero-order hold (Γ moves the position too), for the condensed maps."""
+
+    def __init__(self, dt: float, eta: float, mass: float) -> None:
+        a = 1.0 - eta
+        self.Phi = np.block([[np.eye(3), dt * np.eye(3)], [np.zeros((3, 3)), a * np.eye(3)]])
+        self.Gamma = np.vstack([0.5 * dt * dt / mass * np.eye(3), dt / mass * np.eye(3)])
+
+    def rollout(self, x0: np.ndarray, controls: np.ndarray) -> np.ndarray:
+        out, x = [], np.asarray(x0, float)
+        for u in controls:
+            x = self.Phi @ x + self.Gamma @ u
+            out.append(x)
+        return np.array(out)
+
+
+def test_condensed_maps_and_reachable_box_follow_the_models_phi_gamma(rng: np.random.Generator) -> None:
+    from companion.core.planning.condensed import position_maps
+    from companion.core.planning.disjunctions import reachable_position_box
+
+    model = _ZohModel(0.5, 0.3, 2.0)
+    s0 = rng.normal(size=6)
+    a, G, c, V = position_maps(model, s0, 6)  # type: ignore[arg-type]
+    p_lo, p_hi, _, _ = reachable_position_box(s0, 6, model, 50.0, 1.5)  # type: ignore[arg-type]
+    for _ in range(20):
+        U = rng.uniform(-1.5, 1.5, size=(6, 3))
+        states = model.rollout(s0, U)
+        np.testing.assert_allclose(a + G @ U.ravel(), states[:, 0:3], atol=1e-12)
+        np.testing.assert_allclose(c + V @ U.ravel(), states[:, 3:6], atol=1e-12)
+        assert np.all(states[:, 0:3] >= p_lo - 1e-9) and np.all(states[:, 0:3] <= p_hi + 1e-9)
+
+
+def test_a_budgeted_search_without_a_hint_dives_to_a_plan() -> None:
+    """Instance 16 of the stored companion-like group: best-first alone ends 60 QPs without an incumbent;
+    the first dive (bnb.DIVE) gives one within the budget."""
+    import json
+    from pathlib import Path
+
+    from companion.core.planning.backends import bnb
+    from companion.instances import problem_from_json
+
+    stored = json.loads((Path(__file__).resolve().parents[1] / "data" / "search_instances.json").read_text())
+    dq = p3_disjunctive(problem_from_json(stored["c9T5tp"][16]))
+    res = bnb.branch_and_bound(dq, qp_limit=60)
+    assert res.U is not None and res.objective is not None and np.isfinite(res.objective)
+    assert res.qps <= 61

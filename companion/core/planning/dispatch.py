@@ -10,7 +10,7 @@ from __future__ import annotations
 import time
 from collections.abc import Mapping
 from dataclasses import replace
-from typing import Protocol
+from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
@@ -20,8 +20,10 @@ from companion.core.planning import verify
 from companion.core.planning.backends import DEFAULT_BACKEND, backend_form, get_backend
 from companion.core.planning.disjunctions import reachable_position_box
 from companion.core.planning.disjunctive import ClaimKey, DisjunctiveQP, chosen_costs
-from companion.core.planning.miqp import MIQP, MIQPLayout
 from companion.core.planning.result import PlanResult
+
+if TYPE_CHECKING:  # the MIQP form: its modules load with the MIQP backends' path
+    from companion.core.planning.miqp import MIQP, MIQPLayout
 
 Array = NDArray[np.float64]
 
@@ -95,7 +97,7 @@ def _solve_once(problem: Problem, backend: str, time_limit: float | None, mip_ga
     t0 = time.perf_counter()
     s0 = np.asarray(problem.initial_state, float)
     m = problem.model
-    _, _, v_lo, v_hi = reachable_position_box(s0, problem.horizon, m.dt, m.phi, m.gamma, problem.v_max, problem.u_max)
+    _, _, v_lo, v_hi = reachable_position_box(s0, problem.horizon, m, problem.v_max, problem.u_max)
     if np.any(v_lo > v_hi + 1e-12):
         return PlanResult.failed("infeasible", f"initial speed {np.abs(s0[3:6]).max():.2f} m/s cannot be brought "
                                  f"within v_max {problem.v_max}", backend=backend,

@@ -16,6 +16,17 @@ unless a cost-free disjunction (an obstacle) is violated. Nodes are expanded
 best-first, so the first leaf popped is optimal; branching is on the violated
 disjunction with the largest cost (cost-free ones first), one child per option.
 
+The children partition the plans instead of overlapping: with the options in (cost, index) order,
+child k also requires every earlier one-row option to fail (its row reversed, a half-space), so
+"pay" for interference keeps the position inside the peer's polytope (every face reversed) and face
+l keeps faces before it failing. A plan lies in the child of its cheapest holding option, whose cost
+it scores, so the bound stays valid and no plan is searched twice (the 12 face options of a
+polytope overlap widely). A child's QP is solved when the child is made (pruned at once if its
+bound reaches the incumbent, priced as an incumbent otherwise) unless the parent's optimum already
+keeps the child's rows, which leaves it optimal. Without an incumbent (no usable hint) the search
+first dives depth first for one (`DIVE`), each level taking the option the parent's solution
+violates least: under a QP budget the drone then always has a plan to fly.
+
 The node QP (n variables, a few dozen rows) is solved by DAQP's dual
 active-set method, warm-started from its parent's active set (`dual_start`:
 a child's rows extend its parent's); its Hessian may be only PSD (P3 with
@@ -44,6 +55,13 @@ _INF = 1e30
 QP_PRIMAL_TOL = 1e-9
 HOLD_TOL = 1e-7  # metres: a row within this of holding at a node solution counts as holding
 _OK_FLAGS = (1, 2, 4)
+#: children of a disjunction partition its options' regions (each takes "the earlier one-row options fail")
+PARTITION = True
+#: a child's QP is solved (and its plan priced) when it is created, not when it is popped
+EAGER = True
+#: without an incumbent, dive depth first for one (at most DIVE_QPS node QPs) before the best-first search
+DIVE = True
+DIVE_QPS = 40
 
 
 @dataclass
@@ -77,19 +95,48 @@ class _QP:
         self.calls = 0
         m0 = dq.A0.shape[0]
         blocks, ub, lb = [dq.A0], [dq.hi0], [dq.lo0]
-        self.rows_of: dict[tuple[int, int], Array] = {}
+        # (disjunction, option) -> (its own rows' indices, indices of the reversed rows of the one-row options
+        # before it in (cost, index) order); the index array a child's QP gathers is made on first use
+        self._parts: dict[tuple[int, int], tuple[range, tuple[int, ...]]] = {}
+        self._rows: dict[tuple[int, int], Array] = {}
         at = m0
         for i, d in enumerate(dq.disjunctions):
+            own: dict[int, range] = {}
             for k, o in enumerate(d.options):
                 if o.b.size:
-                    blocks.append(o.A); ub.append(o.b); lb.append(np.full(o.b.size, -_INF))
-                    self.rows_of[(i, k)] = np.arange(at, at + o.b.size, dtype=np.intp)
+                    blocks.append(o.A); ub.append(o.b)
+                    own[k] = range(at, at + o.b.size)
                     at += o.b.size
+            order = sorted(range(len(d.options)), key=lambda j: (d.options[j].cost, j))
+            single = [k for k in order if d.options[k].b.size == 1] if PARTITION else []
+            failed: dict[int, int] = {}
+            for k in single:
+                blocks.append(-d.options[k].A); ub.append(-d.options[k].b)
+                failed[k] = at
+                at += 1
+            before: tuple[int, ...] = ()
+            for k in order:
+                if k in own or before:
+                    self._parts[(i, k)] = (own.get(k, range(0)), before)
+                if k in failed:
+                    before = before + (failed[k],)
+        lb.append(np.full(at - m0, -_INF))
         self.R = np.ascontiguousarray(np.vstack(blocks)) if at else np.zeros((0, self.n))
         self.hi = np.minimum(np.concatenate(ub), _INF) if ub else np.zeros(0)
         self.lo = np.maximum(np.concatenate(lb), -_INF) if lb else np.zeros(0)
         self.u_ub, self.u_lb = np.minimum(dq.u_ub, _INF), np.maximum(dq.u_lb, -_INF)
         self.base = np.arange(m0, dtype=np.intp)
+
+    def has_rows(self, key: tuple[int, int]) -> bool:
+        return key in self._parts
+
+    def rows_of(self, key: tuple[int, int]) -> Array:
+        """Row indices of option `key` in its child: its own rows, then the earlier one-row options reversed."""
+        idx = self._rows.get(key)
+        if idx is None:
+            own, before = self._parts[key]
+            idx = self._rows[key] = np.array(list(own) + list(before), dtype=np.intp)
+        return idx
 
     def solve(self, keys: tuple[tuple[int, int], ...], dual: Array | None = None) -> tuple[Array, float, Array] | None:
         """The QP with the rows of the options `keys` added to the base rows: (U, value, multipliers).
@@ -98,7 +145,7 @@ class _QP:
         start: DAQP starts from that active set, and a child adds a row or two to its parent's.
         """
         dq = self.dq
-        idx = np.concatenate([self.base] + [self.rows_of[k] for k in keys]) if keys else self.base
+        idx = np.concatenate([self.base] + [self.rows_of(k) for k in keys]) if keys else self.base
         A, hi, lo = self.R[idx], self.hi[idx], self.lo[idx]
         bu = np.concatenate([self.u_ub, hi])
         bl = np.concatenate([self.u_lb, lo])
@@ -188,9 +235,8 @@ def _search(
 ) -> BnbResult:
     """Exact best-first search; `abs_tol` (relative to max(1, |objective|)) is the proof tolerance.
 
-    Children are bounded lazily: a child inherits its parent's QP value (a valid
-    lower bound, its rows only shrink the feasible set) and its own QP is solved
-    only when it reaches the top of the queue.
+    A child inherits its parent's QP value (a valid lower bound, its rows only shrink the feasible
+    set) until its own QP is solved (`EAGER`: when it is made; else when it reaches the top of the queue).
     """
     t0 = clock()
     qp = _QP(dq)
@@ -240,7 +286,7 @@ def _search(
                 continue
             fixed = dict(node.fixed)
             fixed[worst] = k
-            if o.b.size == 0:
+            if not qp.has_rows((worst, k)):
                 children.append(_Node(node.qp_value + base, -seq, fixed, node.rows, base, node.U, node.qp_value, True,
                                       node.dual))
             else:
@@ -253,6 +299,13 @@ def _search(
         return value, ([] if worst < 0 else branch(node, worst, np.inf))
 
     def evaluate(node: _Node) -> bool:
+        if node.rows:
+            new = qp.rows_of(node.rows[-1])
+            if np.all(qp.R[new] @ node.U <= qp.hi[new]):  # the parent's optimum keeps the new rows: still optimal
+                node.evaluated = True
+                if node.dual is not None:
+                    node.dual = np.concatenate([node.dual, np.zeros(new.size)])
+                return True
         sol = qp.solve(node.rows, node.dual)
         if sol is None:
             return False
@@ -260,6 +313,40 @@ def _search(
         node.bound = sol[1] + node.base
         node.evaluated = True
         return True
+
+    def dive(start: _Node, cap: int) -> tuple[float, Array, int] | None:
+        """Depth first from `start` to the first feasible plan, each level taking the option its parent's
+        solution violates least (backtracking on infeasible QPs), at most `cap` QPs: a first incumbent."""
+        used0, seen = qp.calls, 0
+        stack = [start]
+        while stack and qp.calls - used0 < cap:
+            if time_limit is not None and clock() - t0 > time_limit:
+                break
+            node = stack.pop()
+            if not node.evaluated and not evaluate(node):
+                continue
+            seen += 1
+            value, worst = price(node)
+            if np.isfinite(value):
+                return value, node.U, seen
+            if worst < 0:
+                continue
+
+            def violation(c: _Node) -> float:
+                if c.rows == node.rows:
+                    return 0.0
+                r = qp.rows_of(c.rows[-1])
+                return float(np.max(qp.R[r] @ node.U - qp.hi[r]))
+
+            stack.extend(sorted(branch(node, worst, np.inf), key=violation, reverse=True))
+        return None
+
+    if best_U is None and DIVE:
+        cap = DIVE_QPS if qp_limit is None else min(DIVE_QPS, max(qp_limit - qp.calls, 0))
+        found = dive(heap[0], cap)
+        if found is not None:
+            best_val, best_U = found[0], found[1]
+            nodes += found[2]
 
     timed_out = False
     why = "time limit"
@@ -295,6 +382,15 @@ def _search(
             cut = cutoff()
         if worst >= 0:
             for child in branch(node, worst, cut):
+                if EAGER and not child.evaluated and (qp_limit is None or qp.calls < qp_limit):
+                    if not evaluate(child) or child.bound >= cut:
+                        continue
+                    cval, _ = price(child)
+                    if cval < best_val:
+                        best_val, best_U = cval, child.U
+                        cut = cutoff()
+                        if child.bound >= cut:
+                            continue
                 heapq.heappush(heap, child)
     if timed_out and best_U is None:
         # Anytime without an incumbent (a hard disjunction unresolved): dive greedily from the best open node.
