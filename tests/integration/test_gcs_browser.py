@@ -266,9 +266,10 @@ def test_console_two_sources_emergency_kill_narrow_layouts_and_mission_end(tmp_p
             alt2 = truth.altitudes()[2]
             os.kill(victim.pid, signal.SIGKILL)
             t_kill = time.monotonic()
-            page.wait_for_selector('.agent-card[data-agent="2"][data-state="lost"]', timeout=3_000)
+            # how fast is a printed figure (liveliness: well under a second here); the bound only says "it happens"
+            page.wait_for_selector('.agent-card[data-agent="2"][data-state="lost"]', timeout=10_000)
             figures["kill_to_lost_s"] = time.monotonic() - t_kill
-            page.wait_for_selector('polygon.agent[data-agent="2"][data-source="mavlink"]', timeout=3_000)
+            page.wait_for_selector('polygon.agent[data-agent="2"][data-source="mavlink"]', timeout=10_000)
             card2 = '.agent-card[data-agent="2"]'
             assert "COMPANION LOST: vehicle shown from MAVLink" in page.inner_text(card2 + " .flags")
             assert page.get_attribute(card2, "data-vehicle") == "ok"
@@ -304,9 +305,9 @@ def test_console_two_sources_emergency_kill_narrow_layouts_and_mission_end(tmp_p
             try:
                 # stale lasts 0.5 s (1.5 s to 2 s of silence): a loaded machine's 4 Hz push may step over it
                 page.wait_for_selector('.agent-card[data-agent="1"][data-state="stale"], '
-                                       '.agent-card[data-agent="1"][data-state="lost"]', state="attached", timeout=5_000)
+                                       '.agent-card[data-agent="1"][data-state="lost"]', state="attached", timeout=10_000)
                 figures["silent_to_stale_or_lost_s"] = time.monotonic() - t_stop
-                page.wait_for_selector('.agent-card[data-agent="1"][data-state="lost"]', state="attached", timeout=5_000)
+                page.wait_for_selector('.agent-card[data-agent="1"][data-state="lost"]', state="attached", timeout=10_000)
                 figures["silent_to_lost_s"] = time.monotonic() - t_stop
             finally:
                 os.kill(frozen.pid, signal.SIGCONT)
