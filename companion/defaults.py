@@ -51,6 +51,9 @@ AIRFRAME_A_MAX_M_S2 = 8.0
 MAVLINK_API_PORT_BASE = 14540
 MAVLINK_GCS_PORT = 14550
 ZENOH_PORT_BASE = 7447
+#: the agents' point-mass model (companion.core.models): "zoh", its exact discretisation (positions agree with the
+#: velocities, so a lagging vehicle can fly the plan: docs/tracker.md), or "euler", eq. PhiGamma as the paper writes it
+AGENT_MODEL = "zoh"
 #: the plan tracker (companion.tracking, docs/tracker.md), with feedforward where the autopilot takes it; the
 #: autopilot's closed velocity loop per flavour (time constant, acceleration limit) as the emulated vehicles'
 TRACKER_ENABLED = False  # measured to slow the team: docs/tracker.md, "In the companion"

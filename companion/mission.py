@@ -26,7 +26,7 @@ from pydantic import Field, field_validator, model_validator
 
 from companion import defaults as D
 from companion.core.geometry import Cuboid
-from companion.core.models import PointMassModel
+from companion.core.models import Discretisation, PointMassModel
 from companion.core.planning.p3 import Weights
 from companion.frames import GeodeticOrigin
 from companion.instances import ObstacleIn, WeightsIn
@@ -123,6 +123,10 @@ class PlannerIn(Strict):
     """P3, the agents' planning problem (Sec. Distributed Control)."""
 
     horizon: Annotated[int, Field(ge=2, le=20)] = D.HORIZON  # T, steps
+    #: the agents' point-mass model (eq. agent_dynamics) every consumer uses (P2/P3, peers' plans, the in-process
+    #: vehicles, the tracker's reference): "zoh", the exact discretisation of ṗ = v, v̇ = −c v + u/m with
+    #: e^{−cΔt} = 1 − η (positions agree with velocities); "euler", eq. PhiGamma as the paper writes it
+    agent_model: Discretisation = D.AGENT_MODEL
     weights: WeightsIn = WeightsIn()  # w1 (tracking), w2 (interference), w3 (goal) of eq. mi
     #: G_o of the agents' terminal term: the predicted target position at t+T, or the target's goal
     agent_goal: Literal["target_prediction", "target_goal"] = "target_prediction"
@@ -209,7 +213,7 @@ class MissionIn(Strict):
     # -- typed views for the core ------------------------------------------------------
     def agent_model(self) -> PointMassModel:
         v = self.agent_vehicle
-        return PointMassModel(self.dt_s, v.eta, v.mass_kg)
+        return PointMassModel(self.dt_s, v.eta, v.mass_kg, self.planner.agent_model)
 
     def target_model(self) -> PointMassModel:
         v = self.target.vehicle

@@ -24,6 +24,7 @@ from typing import Any
 import numpy as np
 
 from companion.autopilot import AutopilotLink
+from companion.core.models import PointMassModel
 from companion.engage import Ack, EngageMachine, Phase, Telemetry
 from companion.mission import TrackerIn
 from companion.safety import Mode
@@ -46,7 +47,7 @@ class Flight:
         self._last_sent: float | None = None
         self._tasks: set[asyncio.Task[Any]] = set()
         self.track = FlightTracker(tracker if tracker is not None else TrackerIn(enabled=False), dt_s, lockstep,
-                                   machine.safety.limits, event)
+                                   machine.safety.limits, event, machine.ps.model)
 
     def _spawn(self, coro: Any) -> None:
         task = asyncio.get_running_loop().create_task(coro)
@@ -156,8 +157,10 @@ class FlightTracker:
     velocity as without it. The plan-following error at each step start is measured either way.
     """
 
-    def __init__(self, cfg: TrackerIn, dt_s: float, lockstep: bool, safety_limits: Any, event: EventFn) -> None:
+    def __init__(self, cfg: TrackerIn, dt_s: float, lockstep: bool, safety_limits: Any, event: EventFn,
+                 agent_model: PointMassModel | None = None) -> None:
         self.cfg, self.dt_s, self.lockstep, self.event = cfg, dt_s, lockstep, event
+        self.agent_model = agent_model  # the plans' model: its continuous motion is the reference
         self.safety_limits = safety_limits
         self.tracker: PlanTracker | None = None
         self._built_for: str | None = None
@@ -181,7 +184,8 @@ class FlightTracker:
         stages = dict(horizon=3, stage_s=self.dt_s, held_stages=True, knot_decay=0.01) if self.lockstep else {}
         w0 = time.monotonic()
         self.tracker = PlanTracker(TrackerConfig(model=LoopModel(tau_s=tau, a_max_m_s2=a_max),
-                                                 budget_s=self.cfg.budget_s, weights=weights, **stages),  # type: ignore[arg-type]
+                                                 budget_s=self.cfg.budget_s, weights=weights,
+                                                 agent_model=self.agent_model, **stages),  # type: ignore[arg-type]
                                    TrackerLimits.from_safety(self.safety_limits))
         self._built_for = flavour
         why = self.tracker.unavailable

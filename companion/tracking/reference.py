@@ -2,10 +2,17 @@
 
 A plan adopted at step start t gives the agent's positions and velocities at the
 step boundaries t + kΔt, k = 1..T (eq. agent_dynamics, s_{t+k|t}); the state the
-plan was made from is the knot at k = 0. Between knots the profile is the cubic
-Hermite curve through both ends' positions and velocities, so it passes through
-every planned position at its boundary time. Before the first knot the profile
-extends backward at the start velocity, after the last at the last velocity.
+plan was made from is the knot at k = 0. Between knots:
+
+- with the agent model's exact discretisation ("zoh", `companion.core.models`), the model's own
+  continuous motion under the step's force (recovered from the velocity row), so positions,
+  velocities and accelerations are the plan's at every instant and meet every knot;
+- without a model or with "euler" (whose positions move with the velocity one step late, so no
+  continuous motion meets both rows), the cubic Hermite curve through both ends' positions and
+  velocities, which meets every planned position at its boundary time.
+
+Before the first knot the profile extends backward at the start velocity, after the last at the
+last velocity.
 """
 from __future__ import annotations
 
@@ -13,6 +20,8 @@ from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
+
+from companion.core.models import PointMassModel
 
 Array = NDArray[np.float64]
 
@@ -25,9 +34,17 @@ class PlanProfile:
     dt_s: float
     positions: Array
     velocities: Array
+    #: the agent model the plan was made with: its continuous motion between the knots when "zoh"
+    model: PointMassModel | None = None
+
+    @property
+    def exact(self) -> bool:
+        """The profile is the model's continuous motion (not a cubic through the knots)."""
+        return self.model is not None and self.model.discretisation == "zoh"
 
     @staticmethod
-    def from_plan(t_plan: float, dt_s: float, start_state: Array, positions: Array, velocities: Array) -> "PlanProfile":
+    def from_plan(t_plan: float, dt_s: float, start_state: Array, positions: Array, velocities: Array,
+                  model: PointMassModel | None = None) -> "PlanProfile":
         """A plan's profile: `start_state` (6,) [p, v] at `t_plan`, planned `positions`/`velocities` (T, 3) after it."""
         s = np.asarray(start_state, float)
         p = np.asarray(positions, float)
@@ -40,19 +57,36 @@ class PlanProfile:
             raise ValueError("plan has non-finite values")
         if not (np.isfinite(t_plan) and dt_s > 0 and np.isfinite(dt_s)):
             raise ValueError(f"t_plan must be finite and dt_s positive, got {t_plan}, {dt_s}")
-        return PlanProfile(float(t_plan), float(dt_s), np.vstack([s[0:3], p]), np.vstack([s[3:6], v]))
+        if model is not None and abs(model.dt - dt_s) > 1e-9 * dt_s:
+            raise ValueError(f"the agent model's dt {model.dt} s is not the plan's {dt_s} s")
+        return PlanProfile(float(t_plan), float(dt_s), np.vstack([s[0:3], p]), np.vstack([s[3:6], v]), model)
+
+    def controls(self) -> Array:
+        """The plan's forces u_0..u_{T−1} (T, 3), from its velocity row (needs a model)."""
+        if self.model is None:
+            raise ValueError("a profile without a model has no controls")
+        return self.model.controls_of(self.velocities[0], self.velocities[1:])
 
     def rebased(self, k: int, state: Array) -> "PlanProfile":
         """The plan still flown after its boundary k, restarted from the vehicle's measured `state` there.
 
-        The next plan will start from that state, and the agent model puts its first position at
-        p + Δt v (eq. agent_dynamics: position moves with the current velocity); the later knots
-        roll the same model forward with this plan's remaining velocities (as `slots.predicted_plan`).
+        The next plan will start from that state. With a "zoh" model the rest of this plan's forces are
+        rolled on from it (past the horizon: the force that holds the velocity). Otherwise the Euler
+        model puts the first position at p + Δt v (eq. agent_dynamics: position moves with the current
+        velocity) and the later knots roll on with this plan's remaining velocities (as `slots.predicted_plan`).
         """
         s = np.asarray(state, float)
+        if self.exact:
+            m = self.model
+            assert m is not None
+            u = self.controls()[k:] if k < self.horizon else (1.0 - m.phi) / m.gamma * s[None, 3:6]
+            roll = m.rollout(s, u)
+            return PlanProfile(self.t0 + k * self.dt_s, self.dt_s, np.vstack([s[0:3], roll[:, 0:3]]),
+                               np.vstack([s[3:6], roll[:, 3:6]]), m)
         vs = self.velocities[k + 1:] if k < self.horizon else self.velocities[-1:]
         ps = s[0:3] + self.dt_s * np.cumsum(np.vstack([s[3:6], vs[:-1]]), axis=0)
-        return PlanProfile(self.t0 + k * self.dt_s, self.dt_s, np.vstack([s[0:3], ps]), np.vstack([s[3:6], vs]))
+        return PlanProfile(self.t0 + k * self.dt_s, self.dt_s, np.vstack([s[0:3], ps]), np.vstack([s[3:6], vs]),
+                           self.model)
 
     @property
     def horizon(self) -> int:
@@ -63,7 +97,30 @@ class PlanProfile:
 
     def sample(self, times: Array) -> tuple[Array, Array]:
         """Positions and velocities (n, 3) of the profile at `times` (n,)."""
+        pos, vel, _ = self.sample_full(times)
+        return pos, vel
+
+    def sample_full(self, times: Array) -> tuple[Array, Array, Array | None]:
+        """Positions, velocities and (for an exact profile, else None) accelerations (n, 3) at `times` (n,)."""
         t = np.atleast_1d(np.asarray(times, float))
+        if self.exact and self.horizon > 0:
+            m = self.model
+            assert m is not None
+            k = np.clip(np.floor((t - self.t0) / self.dt_s + 1e-12).astype(int), 0, self.horizon - 1)
+            s = np.clip(t - (self.t0 + k * self.dt_s), 0.0, self.dt_s)
+            x = np.hstack([self.positions[k], self.velocities[k]])
+            pos, vel, acc = m.within_step(x, self.controls()[k], s)
+            before, after = (t < self.t0)[:, None], (t > self.knot_times()[-1])[:, None]
+            pos = np.where(before, self.positions[0] + (t - self.t0)[:, None] * self.velocities[0], pos)
+            vel = np.where(before, self.velocities[0], vel)
+            pos = np.where(after, self.positions[-1] + (t - self.knot_times()[-1])[:, None] * self.velocities[-1], pos)
+            vel = np.where(after, self.velocities[-1], vel)
+            acc = np.where(before | after, 0.0, acc)
+            return pos, vel, acc
+        pos, vel = self._hermite(t)
+        return pos, vel, None
+
+    def _hermite(self, t: Array) -> tuple[Array, Array]:
         h = self.dt_s
         s = (t - self.t0) / h
         k = np.clip(np.floor(s).astype(int), 0, self.horizon - 1) if self.horizon > 0 else np.zeros(t.shape, int)

@@ -19,6 +19,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
+from companion.core.models import PointMassModel
 from companion.tracking.mpc import LoopModel, MpcSolution, MpcWeights, VelocityLoopMpc, shoot_held_command
 from companion.tracking.reference import PlanProfile
 
@@ -42,6 +43,9 @@ class TrackerConfig:
     #: weight of the plan's j-th boundary ahead: knot × knot_decay^j (below 1: the next boundary first, as when
     #: every plan is made from the state measured at its boundary and commands are held per step)
     knot_decay: float = 1.0
+    #: the agent model the plans are made with (`MissionIn.agent_model`): with "zoh" the reference is its
+    #: continuous motion; None or "euler": a cubic through the knots
+    agent_model: PointMassModel | None = None
 
     def __post_init__(self) -> None:
         if not (self.budget_s > 0 and math.isfinite(self.budget_s)):
@@ -113,7 +117,7 @@ class PlanTracker:
         Returns plan_follow_error_m: ‖p_vehicle − p_plan‖ of the plan flown so far at its boundary `t_plan`
         (the vehicle's position being `start_state`'s), or None when no earlier plan has a knot there.
         """
-        new = PlanProfile.from_plan(t_plan, dt_s, start_state, positions, velocities)
+        new = PlanProfile.from_plan(t_plan, dt_s, start_state, positions, velocities, self.config.agent_model)
         err = self.follow_error(t_plan, new.positions[0])
         self.profile, self._plan = new, new
         return err

@@ -12,7 +12,7 @@ import pytest
 
 pytest.importorskip("casadi")
 
-from companion.bench.tracker import FlightSpec, fly  # noqa: E402
+from companion.bench.tracker import FlightSpec, agent_model, fly  # noqa: E402
 from companion.safety import SafetyLimits  # noqa: E402
 from companion.tracking.mpc import LoopModel  # noqa: E402
 from companion.tracking.reference import PlanProfile  # noqa: E402
@@ -23,8 +23,8 @@ SEEDS = (1, 2, 3)
 
 
 def tracker(spec: FlightSpec, tau_model_s: float = 0.3, **kw: object) -> PlanTracker:
-    return PlanTracker(TrackerConfig(model=LoopModel(tau_s=tau_model_s), **kw),  # type: ignore[arg-type]
-                       TrackerLimits.from_safety(spec.safety), timer=lambda: 0.0)
+    return PlanTracker(TrackerConfig(model=LoopModel(tau_s=tau_model_s), agent_model=agent_model(spec),  # type: ignore[arg-type]
+                                     **kw), TrackerLimits.from_safety(spec.safety), timer=lambda: 0.0)
 
 
 def test_profile_passes_through_every_planned_position_and_rebases_with_the_agent_model() -> None:
@@ -56,7 +56,7 @@ def test_tracker_beats_hold_the_next_velocity_at_the_step_boundaries(vehicle_tau
     """Two lags (one as modelled, one slower than modelled), three seeds, the same plans' generator."""
     mpc, hold = [], []
     for seed in SEEDS:
-        spec = FlightSpec(seed=seed, steps=25, vehicle_tau_s=vehicle_tau_s)
+        spec = FlightSpec(seed=seed, steps=25, vehicle_tau_s=vehicle_tau_s, agent_model="euler")
         mpc += fly(spec, "mpc", tracker(spec)).errors_m
         hold += fly(spec, "hold").errors_m
     assert len(mpc) == len(hold) == 3 * 24
@@ -68,7 +68,7 @@ def test_tracker_beats_hold_the_next_velocity_at_the_step_boundaries(vehicle_tau
 @pytest.mark.parametrize("flavour", [Flavour.PX4, Flavour.ARDUPILOT])
 def test_vehicle_slower_than_modelled_with_feedforward_still_within_limits(flavour: Flavour) -> None:
     """Lag twice the model's, a lower acceleration limit: the error stays below the baseline's; limits hold."""
-    spec = FlightSpec(seed=7, steps=25, vehicle_tau_s=0.6, vehicle_a_max_m_s2=6.0, flavour=flavour)
+    spec = FlightSpec(seed=7, steps=25, vehicle_tau_s=0.6, vehicle_a_max_m_s2=6.0, flavour=flavour, agent_model="euler")
     for mode in ("mpc", "mpc_ff"):
         t = tracker(spec)
         f = fly(spec, mode, t)
@@ -199,7 +199,7 @@ def _fly_held(seed: int, vehicle_tau_s: float, tracked: bool) -> tuple[np.ndarra
     from companion.frames import enu_to_ned, ned_to_enu
     from sim_bridge.vehicle import Mode, Vehicle, VehicleConfig
 
-    spec = FlightSpec(seed=seed)
+    spec = FlightSpec(seed=seed, agent_model="euler")
     rng = np.random.default_rng(seed)
     veh = Vehicle(VehicleConfig(Flavour.PX4, tau_s=vehicle_tau_s))
     veh.start_airborne(30.0)
@@ -276,3 +276,22 @@ def test_flight_tracker_off_streams_nothing_of_its_own_but_measures_the_error() 
         assert (sp is None) is (not enabled)
         assert ft.velocity(sp) is None if not enabled else ft.velocity(sp) is not None
         assert ft.acceleration(sp) is None  # lock-step: velocity only
+
+
+# ---------------------------------------------------------------- plans of the exact ("zoh") agent model
+@pytest.mark.parametrize("vehicle_tau_s", [0.3, 0.6])
+def test_zoh_plans_are_flown_in_position_and_velocity_by_a_lagging_vehicle(vehicle_tau_s: float) -> None:
+    """Plans whose positions agree with their velocities (companion.core.models "zoh"), adopted at their boundary,
+    flown with feedforward by the emulated vehicle (one lag as modelled, one twice as slow), four seeds: the
+    vehicle is at p_{t+1} with v_{t+1}, where the Euler plans' p_{t+1} is only reached at the old velocity."""
+    pos, vel, euler_vel = [], [], []
+    for seed in (1, 2, 3, 4):
+        for model, out in (("zoh", vel), ("euler", euler_vel)):
+            spec = FlightSpec(seed=seed, steps=25, adopt_delay_s=0.0, vehicle_tau_s=vehicle_tau_s, agent_model=model)
+            f = fly(spec, "mpc_ff", tracker(spec))
+            out += f.velocity_errors_m_s
+            if model == "zoh":
+                pos += f.errors_m
+    assert np.percentile(pos, 95) < 0.1
+    assert np.percentile(vel, 95) < 0.8
+    assert np.percentile(vel, 95) < 0.3 * np.percentile(euler_vel, 95)

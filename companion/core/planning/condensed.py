@@ -25,14 +25,16 @@ def position_maps(model: PointMassModel, s0: Array, horizon: int) -> tuple[Array
     """p_{k+1} = a_k + G_k U and v_{k+1} = c_k + V_k U for U = [u_0; …; u_{T−1}] (3T).
 
     Every axis has the same scalar response (eq. PhiGamma): the velocity at step
-    k+1 takes γ φ^{k−j} of u_j (k ≥ j), and p_{k+1} = p_k + Δt v_k.
+    k+1 takes γ φ^{k−j} of u_j (k ≥ j), and p_{k+1} = p_k + Φ_pv v_k + Γ_p u_k
+    (Φ_pv = Δt, Γ_p = 0 for the paper's Euler step; `PointMassModel`).
     """
     T, n = horizon, 3 * horizon
     k = np.arange(T)
     lag = k[:, None] - k[None, :]
     vel = np.where(lag >= 0, model.gamma * model.phi ** np.maximum(lag, 0), 0.0)  # (T, T)
-    pos = np.zeros((T, T))
-    pos[1:] = model.dt * np.cumsum(vel[:-1], axis=0)
+    inc = model.gamma_p * np.eye(T)
+    inc[1:] += model.phi_pv * vel[:-1]
+    pos = np.cumsum(inc, axis=0)
     zero = model.rollout(s0, np.zeros((T, 3)))
     G = np.zeros((T, 3, n))
     V = np.zeros((T, 3, n))

@@ -52,9 +52,11 @@ class Affine3:
 
 
 def reachable_position_box(
-    s0: Array, horizon: int, dt: float, phi: float, gamma: float, v_max: float, u_max: float
+    s0: Array, horizon: int, dt: float, phi: float, gamma: float, v_max: float, u_max: float, gamma_p: float = 0.0
 ) -> tuple[Array, Array, Array, Array]:
     """Outer boxes of positions and velocities at steps 1..T by interval propagation.
+
+    p_{k+1} = p_k + `dt` v_k + `gamma_p` u_k (the model's Φ_pv and Γ_p), v_{k+1} = φ v_k + γ u_k.
 
     Returns (p_lo, p_hi, v_lo, v_hi), each (T, 3). Velocities are clipped to
     ±v_max; an empty velocity interval means no plan can meet the speed bound.
@@ -65,7 +67,7 @@ def reachable_position_box(
     plo, phi_ = s0[0:3].copy(), s0[0:3].copy()
     vlo, vhi = s0[3:6].copy(), s0[3:6].copy()
     for k in range(horizon):
-        plo, phi_ = plo + dt * vlo, phi_ + dt * vhi
+        plo, phi_ = plo + dt * vlo - gamma_p * u_max, phi_ + dt * vhi + gamma_p * u_max
         nvlo = np.maximum(-v_max, phi * vlo - gamma * u_max)
         nvhi = np.minimum(v_max, phi * vhi + gamma * u_max)
         vlo, vhi = nvlo, nvhi

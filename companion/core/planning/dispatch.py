@@ -95,7 +95,8 @@ def _solve_once(problem: Problem, backend: str, time_limit: float | None, mip_ga
     t0 = time.perf_counter()
     s0 = np.asarray(problem.initial_state, float)
     m = problem.model
-    _, _, v_lo, v_hi = reachable_position_box(s0, problem.horizon, m.dt, m.phi, m.gamma, problem.v_max, problem.u_max)
+    _, _, v_lo, v_hi = reachable_position_box(s0, problem.horizon, m.phi_pv, m.phi, m.gamma, problem.v_max, problem.u_max,
+                                             gamma_p=m.gamma_p)
     if np.any(v_lo > v_hi + 1e-12):
         return PlanResult.failed("infeasible", f"initial speed {np.abs(s0[3:6]).max():.2f} m/s cannot be brought "
                                  f"within v_max {problem.v_max}", backend=backend,

@@ -152,7 +152,8 @@ def p1_disjunctive(problem: P1Problem, prune: bool = True) -> DisjunctiveQP:
         Dm[idx, idx] = -1.0
         H = H + 2.0 * problem.smoothing * Dm.T @ Dm
     A0, lo0, hi0 = speed_rows(c, V, problem.v_max)
-    p_lo, p_hi, _, _ = reachable_position_box(s0, T, m.dt, m.phi, m.gamma, problem.v_max, problem.u_max)
+    p_lo, p_hi, _, _ = reachable_position_box(s0, T, m.phi_pv, m.phi, m.gamma, problem.v_max, problem.u_max,
+                                             gamma_p=m.gamma_p)
     rows, disj = hard.disjunctive_parts(problem.hard(), a, G, p_lo, p_hi, problem.margin, prune=prune)
     if rows is not None:
         A0, lo0, hi0 = np.vstack([A0, rows[0]]), np.concatenate([lo0, rows[1]]), np.concatenate([hi0, rows[2]])

@@ -41,7 +41,8 @@ def add_trajectory(
     is what gives every big-M row its tight M.
     """
     s0 = np.asarray(s0, float)
-    p_lo, p_hi, v_lo, v_hi = reachable_position_box(s0, horizon, model.dt, model.phi, model.gamma, v_max, u_max)
+    p_lo, p_hi, v_lo, v_hi = reachable_position_box(s0, horizon, model.phi_pv, model.phi, model.gamma, v_max, u_max,
+                                                    gamma_p=model.gamma_p)
     if np.any(v_lo > v_hi + 1e-12):
         raise InfeasibleBounds(f"{name}: initial speed {np.abs(s0[3:6]).max():.2f} m/s cannot be brought within v_max")
     states = np.empty((horizon, 6), dtype=np.intp)
