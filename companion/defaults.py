@@ -63,6 +63,7 @@ TRACKER_TAU_ARDUPILOT_S = 0.3
 TRACKER_A_MAX_PX4_M_S2 = 8.0
 TRACKER_A_MAX_ARDUPILOT_M_S2 = 8.0
 TRACKER_BUDGET_S = 0.025  # wall time per solve; a solve over it holds the plan's next velocity for that tick
+TRACKER_SOLVE_IN_THREAD = True  # real time: off the event loop (docs/tracker.md "In the companion")
 TRACKER_VELOCITY_WEIGHT = 0.05  # the MPC's own (companion.tracking.mpc.MpcWeights)
 #: a field radar's scan older than this at the step start is not used (s)
 RADAR_MAX_AGE_S = 1.0

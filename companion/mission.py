@@ -317,6 +317,8 @@ class TrackerIn(Strict):
     #: boundaries weigh 300, between them 0.1)
     velocity_weight: Annotated[float, Field(ge=0, le=1e4, allow_inf_nan=False)] = D.TRACKER_VELOCITY_WEIGHT
     budget_s: Annotated[float, Field(gt=0, le=1, allow_inf_nan=False)] = D.TRACKER_BUDGET_S  # wall time per solve; over it: hold v_{t+1}
+    #: real time: solve on a worker thread, never on the event loop (each tick streams the newest finished solve)
+    solve_in_thread: bool = D.TRACKER_SOLVE_IN_THREAD
 
     def loop(self, flavour: str) -> tuple[float, float]:
         """(τ s, a_max m/s²) of this flavour's velocity loop."""

@@ -19,6 +19,7 @@ import asyncio
 import time
 from collections import Counter
 from collections.abc import Callable
+from concurrent.futures import Future, ThreadPoolExecutor
 from typing import Any
 
 import numpy as np
@@ -30,7 +31,7 @@ from companion.mission import TrackerIn
 from companion.safety import Mode
 from companion.step.events import Adopt
 from companion.step.machine import StepMachine
-from companion.tracking.reference import follow_error
+from companion.tracking.reference import PlanProfile, follow_error
 from companion.tracking.tracker import PlanTracker, Setpoint
 
 EventFn = Callable[..., None]  # (category, text, severity=...)
@@ -155,7 +156,14 @@ class FlightTracker:
 
     Off (`enabled = false`) or unavailable, `setpoint` is None and the supervisor checks the plan's next
     velocity as without it. The plan-following error at each step start is measured either way.
+
+    In real time with `solve_in_thread`, every call into the `PlanTracker` runs in order on one worker thread
+    (CasADi releases the GIL while it solves), so a solve never delays the event loop: each tick streams the
+    newest finished solve (made for a tick at most `STALE_S` ago, else the plan's next velocity) and starts the
+    next. In lock-step the solve stays inline: the setpoint sent right after a plan is adopted must be that plan's.
     """
+
+    STALE_S = 0.15  # a finished solve older than this (three 20 Hz ticks) is not streamed
 
     def __init__(self, cfg: TrackerIn, dt_s: float, lockstep: bool, safety_limits: Any, event: EventFn,
                  agent_model: PointMassModel | None = None) -> None:
@@ -169,6 +177,22 @@ class FlightTracker:
         self.sources: Counter[str] = Counter()  # setpoints by source ("mpc", "hold: <why>") since take_log
         self.solve_ms: list[float] = []
         self.cpu_s = 0.0
+        self.threaded = bool(cfg.solve_in_thread) and not lockstep
+        self._pool: ThreadPoolExecutor | None = None
+        self._future: Future[tuple[Setpoint | None, float]] | None = None
+        self._latest: tuple[float, Setpoint] | None = None  # (tick it was solved for, result), threaded only
+        self._solved_for = 0.0
+
+    def _submit(self, fn: Callable[..., Any], *args: Any) -> Future[Any]:
+        if self._pool is None:
+            self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="plan-tracker")
+        return self._pool.submit(fn, *args)
+
+    @staticmethod
+    def _solve(tr: PlanTracker, now: float, x: Any) -> tuple[Setpoint | None, float]:
+        c0 = time.thread_time()
+        tsp = tr.setpoint(now, x)
+        return tsp, time.thread_time() - c0
 
     def _build(self, flavour: str) -> PlanTracker | None:
         if not self.cfg.enabled:
@@ -207,10 +231,19 @@ class FlightTracker:
         self._last_plan = (t, positions)
         tr = self._build(flavour) if flavour is not None else None
         if tr is not None:
+            velocities = np.asarray(plan.velocities_enu, float)
             try:
-                tr.adopt(t, self.dt_s, state, positions, np.asarray(plan.velocities_enu, float))
+                if self.threaded:  # checked here, adopted in order on the tracker's thread
+                    PlanProfile.from_plan(t, self.dt_s, state, positions, velocities, self.agent_model)
+                    self._submit(tr.adopt, t, self.dt_s, state, positions, velocities)
+                else:
+                    tr.adopt(t, self.dt_s, state, positions, velocities)
             except ValueError as exc:  # the stream holds the plan's next velocity until the next plan
-                tr.drop()
+                if self.threaded:
+                    self._submit(tr.drop)
+                    self._latest = None
+                else:
+                    tr.drop()
                 self.event("error", f"plan tracker: plan of step {a.step} not adopted: {exc}", severity="warning")
 
     def setpoint(self, now: float, flavour: str, state: Any, position_time: float | None) -> Setpoint | None:
@@ -222,14 +255,32 @@ class FlightTracker:
         x = np.array(state, float)
         if not self.lockstep and position_time is not None:
             x[0:3] += min(max(0.0, now - position_time), 0.5) * x[3:6]
-        c0 = time.thread_time()
-        tsp = tr.setpoint(now, x)
-        self.cpu_s += time.thread_time() - c0
+        if not self.threaded:
+            tsp, cpu = self._solve(tr, now, x)
+            self._count(tsp, cpu)
+            return tsp
+        fut = self._future
+        if fut is not None and fut.done():
+            self._future = None
+            try:
+                tsp, cpu = fut.result()
+            except Exception as exc:  # noqa: BLE001 - a tracker bug must not stop the stream: hold v_{t+1}
+                self.event("error", f"plan tracker failed: {type(exc).__name__}: {exc}"[:300], severity="warning")
+                tsp, cpu = None, 0.0
+            self._count(tsp, cpu)
+            self._latest = None if tsp is None else (self._solved_for, tsp)
+        if self._future is None:
+            self._solved_for = now
+            self._future = self._submit(self._solve, tr, now, x)
+        latest = self._latest
+        return latest[1] if latest is not None and now - latest[0] <= self.STALE_S else None
+
+    def _count(self, tsp: Setpoint | None, cpu: float) -> None:
+        self.cpu_s += cpu
         if tsp is not None:
             self.sources["mpc" if tsp.source == "mpc" else f"hold: {tsp.reason.split(':')[0][:40]}"] += 1
             if tsp.solve_time_s > 0:
                 self.solve_ms.append(1e3 * tsp.solve_time_s)
-        return tsp
 
     def feedforward(self, tsp: Setpoint | None) -> bool:
         return tsp is not None and self.cfg.feedforward and not self.lockstep and tsp.source == "mpc" \

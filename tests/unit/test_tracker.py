@@ -295,3 +295,47 @@ def test_zoh_plans_are_flown_in_position_and_velocity_by_a_lagging_vehicle(vehic
     assert np.percentile(pos, 95) < 0.1
     assert np.percentile(vel, 95) < 0.8
     assert np.percentile(vel, 95) < 0.3 * np.percentile(euler_vel, 95)
+
+
+def test_flight_tracker_in_real_time_solves_on_its_own_thread_in_order() -> None:
+    """Real time: the tick never waits for a solve; it streams the newest finished one (made for a recent tick)
+    and adoptions and solves run in order on the tracker's thread."""
+    import threading
+    import time
+
+    from companion import schema
+    from companion.core.models import PointMassModel
+    from companion.mission import TrackerIn
+    from companion.setpoints import FlightTracker
+    from companion.step.events import Adopt
+
+    limits = SafetyLimits(v_max_m_s=20.0, geofence_min_enu_m=(0.0, 0.0, 0.0), geofence_max_enu_m=(300.0, 300.0, 100.0),
+                          min_altitude_m=5.0)
+    model = PointMassModel(1.0, 0.2, 3.25, "zoh")
+    x0 = np.array([50.0, 50.0, 30.0, 1.0, 0.0, 0.0])
+    states = model.rollout(x0, np.tile([2.0, 0.0, 0.0], (3, 1)))
+    plan = schema.Plan(sender="1", time_pertaining=0.0, time_sent=0.0, step=0,
+                       positions_enu=tuple(map(tuple, states[:, 0:3])), velocities_enu=tuple(map(tuple, states[:, 3:6])),
+                       solve_status="optimal", solve_time_s=0.0)
+    ft = FlightTracker(TrackerIn(enabled=True), 1.0, False, limits, lambda *a, **k: None, model)
+    assert ft.threaded
+    threads: set[str] = set()
+    original = ft._solve
+
+    def spy(tr: PlanTracker, now: float, x: np.ndarray) -> tuple[object, float]:
+        threads.add(threading.current_thread().name)
+        return original(tr, now, x)
+
+    ft._solve = spy  # type: ignore[method-assign]
+    ft.adopt(Adopt(0, plan, None, x0), "px4")
+    assert ft.setpoint(0.0, "px4", x0, 0.0) is None  # the first solve has not finished: the plan's next velocity
+    sp = None
+    for n in range(1, 200):
+        time.sleep(0.005)
+        sp = ft.setpoint(0.05 * min(n, 2), "px4", x0, 0.0)
+        if sp is not None and sp.source == "mpc":
+            break
+    assert sp is not None and sp.source == "mpc", sp
+    assert threads and all(t.startswith("plan-tracker") for t in threads)
+    assert ft.setpoint(1.0, "px4", x0, 0.0) is None  # newest finished solve too old for this tick
+    assert ft.take_log()["tracker_sources"]["mpc"] >= 1
