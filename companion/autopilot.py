@@ -139,6 +139,11 @@ class AutopilotLink:
         #: the autopilot's LOCAL_POSITION_NED origin in the mission frame, for position setpoints (None: none sent)
         self.local_origin_enu_m: Array | None = None
 
+    @property
+    def position_boot_s(self) -> float | None:
+        """The autopilot's boot time (s) of the last GLOBAL_POSITION_INT (None before the first)."""
+        return self._position_boot_s
+
     # ---------------------------------------------------------------- lifecycle
     def start(self, loop: asyncio.AbstractEventLoop) -> None:
         self._loop = loop

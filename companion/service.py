@@ -205,6 +205,20 @@ class Companion:
         assert self.link is not None
         self._feed(Tick(step, t, self.wait_clock.now(), self.link.state.state_enu))
 
+    def _tick_when_fresh(self, step: int, t: float, since: float) -> None:
+        """Lock-step: the step starts from the autopilot's telemetry of the step's own sim time. The bridge sends it
+        before the clock sample, but it can be read after it; so wait for it (at most `FRESH_WAIT_S` of wall time,
+        then start from what there is): a plan made from a state one step old sends a tracked vehicle back."""
+        boot = self.link.position_boot_s if self.link is not None else None
+        if (self.sim_clock and self.cfg.lockstep and boot is not None and boot < t - 0.02
+                and time.monotonic() - since < self.FRESH_WAIT_S):
+            asyncio.get_running_loop().call_later(0.001, self._tick_when_fresh, step, t, since)
+            return
+        self._step_marks["state_wait_s"] = time.monotonic() - since
+        self._tick(step, t)
+
+    FRESH_WAIT_S = 0.25
+
     def _on_sample(self, key: str, data: bytes, is_put: bool) -> None:
         self.received += 1
         try:
@@ -215,7 +229,7 @@ class Companion:
         if isinstance(msg, schema.SimClock):
             if isinstance(self.clock, SimTime):
                 self.clock.set(msg.sim_time_s)
-            self._tick(msg.step, msg.sim_time_s)
+            self._tick_when_fresh(msg.step, msg.sim_time_s, time.monotonic())
         elif isinstance(msg, schema.RadarScan):
             self._on_scan(msg)
         elif isinstance(msg, STEP_MESSAGES):
@@ -310,6 +324,7 @@ class Companion:
             rec = dict(done.record)
             rec["wall_start"] = self._step_marks.pop(f"wall_start:{done.step}", time.time())
             rec["estimate_s"] = self._step_marks.pop("estimate_s", 0.0)
+            rec["state_wait_s"] = round(self._step_marks.pop("state_wait_s", 0.0), 6)  # lock-step: fresh telemetry
             rec["estimate_sent_s"] = rec.get("radar_wait_s", 0.0) + rec["estimate_s"]
             cpu = time.process_time()  # this process, every thread (Zenoh's, the MAVLink reader), since the last step
             if self._cpu_mark is not None:

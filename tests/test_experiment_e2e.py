@@ -31,22 +31,23 @@ HERE = Path(__file__).resolve().parent
 SCENARIO = HERE / "data" / "short_scenario.toml"
 STEPS, AGENTS, FAILSAFE_K = 10, 3, 5
 
-# Measured spread of the short scenario over seeds 1-20, twice on 2026-12-18 (AMD EPYC 2-core VM,
-# `python -m tests.test_experiment_e2e`, which prints these numbers): with P3 by SCIP and the runner's
-# own step (commit e52ffa7), and with the bnb default and the companions' step machine (merge of main):
-#   detections/step       min 1.2 / 1.3  max 2.2 / 2.2  mean 1.51 / 1.52  sd 0.29 / 0.29
-#   interference/step     min 3.2 / 3.6  max 4.0 / 4.0  mean 3.75 / 3.84  sd 0.22 / 0.10  (ordered pairs; 6 is the maximum)
+# Measured spread of the short scenario over seeds 1-20 on 2026-12-18 (AMD EPYC 2-core VM,
+# `python -m tests.test_experiment_e2e`, which prints these numbers), with the agents' exact ("zoh") point-mass
+# model, the default (`planner.agent_model`, docs/tracker.md); the paper's Euler step gave 1.2-2.2 detections and
+# 3.2-4.0 interference per step (sd 0.29 and 0.10-0.22) on the same seeds:
+#   detections/step       min 1.40  max 1.70  mean 1.53  sd 0.10
+#   interference/step     min 1.40  max 4.20  mean 2.64  sd 0.76  (ordered pairs; 6 is the maximum)
 #   first detection step  0 on every seed (agent 3 starts 15.8 m from the target, inside R)
-#   target landed step    4-7, mean 4.6 (fail-safe after K = 5 jammed steps: >= 4 by definition)
+#   target landed step    4 on every seed (fail-safe after K = 5 jammed steps: >= 4 by definition)
 #   steps with detection  7-8 of 10
 # The test takes the mean over SEEDS (4 seeds); each bound is the measured per-seed range widened by
-# about 3 sd / sqrt(4) of a 4-seed mean (0.45 and 0.35), so a spread like the measured ones on another CPU or
+# about 3 sd / sqrt(4) of a 4-seed mean (0.15 and 1.15), so a spread like the measured one on another CPU or
 # another solver passes, while a regression that halves detections, or lets the agents sit in each other's range
 # (6 pairs per step), fails. Measured on one CPU type only: widen with data from another, never by trial and error.
 SEEDS = (11, 12, 13, 14)
 SPREAD = {
-    "mean_detections_per_step": (1.2 - 0.45, 2.2 + 0.45),
-    "mean_interference_per_step": (3.2 - 0.35, 4.0 + 0.35),
+    "mean_detections_per_step": (1.40 - 0.15, 1.70 + 0.15),
+    "mean_interference_per_step": (1.40 - 1.15, 4.20 + 1.15),
 }
 
 

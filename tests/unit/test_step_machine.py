@@ -324,8 +324,10 @@ def test_team_goes_on_without_a_vanished_member_at_no_cost_in_time() -> None:
 
 
 def test_recovery_plan_is_flown_and_raises_an_event() -> None:
-    """A peer's plan already within d_min of where this agent can get: no feasible plan, the recovery one is flown."""
-    sm = machine(1, peers=(2,))
+    """A peer's plan already within d_min of where this agent can get: no feasible plan, the recovery one is flown.
+    The paper's Euler step fixes the first position (p + Δt v), so nothing can move it out; the exact model's
+    first position can move by Γ_p u_max (3.6 m here), so that premise needs the Euler model."""
+    sm = machine(1, peers=(2,), m=mission(planner={"horizon": 3, "backend": "bnb", "agent_model": "euler"}))
     sm.handle(Received(peer_plan(2, 0, x0=109.0), 0.5))  # agent 2 about to sit on agent 1's position (110, 70, 30)
     sm.handle(radar(1, 1))
     acts = sm.handle(Tick(1, 1.0, 1.0, state(1)))
