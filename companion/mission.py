@@ -123,7 +123,7 @@ class PlannerIn(Strict):
     """P3, the agents' planning problem (Sec. Distributed Control)."""
 
     horizon: Annotated[int, Field(ge=2, le=20)] = D.HORIZON  # T, steps
-    #: the agents' point-mass model (eq. agent_dynamics) every consumer uses (P2/P3, peers' plans, the in-process
+    #: the agents' point-mass model (eq. agent_dynamics) every consumer uses (P2/P3 and their checks, the in-process
     #: vehicles, the tracker's reference): "zoh", the exact discretisation of ṗ = v, v̇ = −c v + u/m with
     #: e^{−cΔt} = 1 − η (positions agree with velocities); "euler", eq. PhiGamma as the paper writes it
     agent_model: Discretisation = D.AGENT_MODEL
