@@ -164,6 +164,7 @@ class FlightTracker:
     """
 
     STALE_S = 0.15  # a finished solve older than this (three 20 Hz ticks) is not streamed
+    LOCKSTEP_BUDGET_S = 1.0
 
     def __init__(self, cfg: TrackerIn, dt_s: float, lockstep: bool, safety_limits: Any, event: EventFn,
                  agent_model: PointMassModel | None = None) -> None:
@@ -205,10 +206,13 @@ class FlightTracker:
         tau, a_max = self.cfg.loop(flavour)
         # lock-step: the bridge flies a whole step on the setpoint it has, so plan commands held per step
         weights = MpcWeights(velocity=self.cfg.velocity_weight)
+        # and simulated time stands while a solve runs, so its wall time costs nothing there: a budget of 1 s only
+        # catches a hung solve (the wall budget made lock-step runs differ by which solves the machine's load delayed)
         stages = dict(horizon=3, stage_s=self.dt_s, held_stages=True, knot_decay=0.01) if self.lockstep else {}
+        budget = max(self.cfg.budget_s, self.LOCKSTEP_BUDGET_S) if self.lockstep else self.cfg.budget_s
         w0 = time.monotonic()
         self.tracker = PlanTracker(TrackerConfig(model=LoopModel(tau_s=tau, a_max_m_s2=a_max),
-                                                 budget_s=self.cfg.budget_s, weights=weights,
+                                                 budget_s=budget, weights=weights,
                                                  agent_model=self.agent_model, **stages),  # type: ignore[arg-type]
                                    TrackerLimits.from_safety(self.safety_limits))
         self._built_for = flavour

@@ -144,8 +144,9 @@ class VelocityLoopMpc:
         self.solve(np.zeros(6), zeros, zeros, np.ones(N), np.zeros(3), np.full(3, -1.0), np.full(3, 1.0), 1.0)
 
     def solve(self, state: Array, ref_positions: Array, ref_velocities: Array, stage_weights: Array,
-              u_prev: Array, box_lo: Array, box_hi: Array, v_max_axis_m_s: float) -> MpcSolution:
-        """One solve from `state` [p, v] (6,); references (N, 3) at the stage ends; box (3,) each."""
+              u_prev: Array, box_lo: Array, box_hi: Array, v_max_axis_m_s: float, warm: bool = True) -> MpcSolution:
+        """One solve from `state` [p, v] (6,); references (N, 3) at the stage ends; box (3,) each. `warm`: start
+        from the last solution (False: from zero, so the result depends on this call's numbers only)."""
         N = self.N
         m = self.model
         par = np.concatenate([np.asarray(state, float), np.asarray(ref_positions, float).T.ravel(order="F"),
@@ -162,7 +163,7 @@ class VelocityLoopMpc:
         ubg = np.concatenate([self._ubg_acc, self._udiag, *([np.concatenate([inf3, hi])] * N)])
         t0 = time.perf_counter()
         try:
-            out = self._solver(x0=self._x0_guess, p=par, lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg)
+            out = self._solver(x0=self._x0_guess if warm else np.zeros_like(self._x0_guess), p=par, lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg)
         except RuntimeError as exc:  # casadi raises on a malformed call or a solver crash
             return MpcSolution(False, f"solver error: {str(exc).splitlines()[0][:200]}", time.perf_counter() - t0)
         dt = time.perf_counter() - t0

@@ -165,9 +165,12 @@ class PlanTracker:
         for j, tk in enumerate(ahead):
             w += cfg.weights.knot * cfg.knot_decay ** j * np.maximum(0.0, 1.0 - np.abs(times - tk) / h)
         lo, hi = self._box(x[0:3], ref_p[-1])
-        u_prev = self._u_prev if self._u_prev is not None else x[3:6]
+        # held commands (lock-step): the solve depends on the state and the plan only, never on how many ticks the
+        # wall-time stream ran while simulated time stood (the smoothness term's last command, the warm start)
+        held = cfg.held_stages
+        u_prev = x[3:6] if held or self._u_prev is None else self._u_prev
         t0 = self._timer()
-        sol: MpcSolution = self._mpc.solve(x, ref_p, ref_v, w, u_prev, lo, hi, self.limits.v_max_m_s)
+        sol: MpcSolution = self._mpc.solve(x, ref_p, ref_v, w, u_prev, lo, hi, self.limits.v_max_m_s, warm=not held)
         elapsed = self._timer() - t0
         if not sol.ok or sol.commands is None or sol.velocities is None or sol.positions is None:
             return self._hold(hold, sol.status, elapsed)

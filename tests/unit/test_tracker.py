@@ -339,3 +339,29 @@ def test_flight_tracker_in_real_time_solves_on_its_own_thread_in_order() -> None
     assert threads and all(t.startswith("plan-tracker") for t in threads)
     assert ft.setpoint(1.0, "px4", x0, 0.0) is None  # newest finished solve too old for this tick
     assert ft.take_log()["tracker_sources"]["mpc"] >= 1
+
+
+def test_held_command_depends_on_state_and_plan_only() -> None:
+    """Lock-step: the command sent after adoption must not depend on how many wall-time ticks solved before it
+    (the smoothness term's last command and the warm start), or a replay of the same seed flies elsewhere."""
+    from companion.core.models import PointMassModel
+
+    model = PointMassModel(1.0, 0.2, 3.25, "zoh")
+    spec = FlightSpec(seed=0)
+    x0 = np.array([0.0, 0.0, 30.0, 4.0, -2.0, 0.0])
+    states = model.rollout(x0, np.tile([6.0, 3.0, 0.0], (5, 1)))
+
+    def fresh() -> PlanTracker:
+        return PlanTracker(TrackerConfig(model=LoopModel(tau_s=0.3), horizon=3, stage_s=1.0, held_stages=True,
+                                         knot_decay=0.01, agent_model=model), TrackerLimits.from_safety(spec.safety),
+                           timer=lambda: 0.0)
+
+    once, busy = fresh(), fresh()
+    for n in range(7):  # earlier ticks on another plan and state
+        busy.adopt(0.0, 1.0, x0 + n, states[:, 0:3] + n, states[:, 3:6])
+        busy.setpoint(0.0, x0 + n)
+    for t in (once, busy):
+        t.adopt(0.0, 1.0, x0, states[:, 0:3], states[:, 3:6])
+    a, b = once.setpoint(0.0, x0), busy.setpoint(0.0, x0)
+    assert a is not None and b is not None and a.source == b.source == "mpc"
+    np.testing.assert_array_equal(a.velocity_enu_m_s, b.velocity_enu_m_s)
