@@ -51,6 +51,9 @@ AIRFRAME_A_MAX_M_S2 = 8.0
 MAVLINK_API_PORT_BASE = 14540
 MAVLINK_GCS_PORT = 14550
 ZENOH_PORT_BASE = 7447
+#: the agents' point-mass model (companion.core.models): "zoh", its exact discretisation (positions agree with the
+#: velocities, so a lagging vehicle can fly the plan: docs/tracker.md), or "euler", eq. PhiGamma as the paper writes it
+AGENT_MODEL = "zoh"
 #: the plan tracker (companion.tracking, docs/tracker.md), with feedforward where the autopilot takes it; the
 #: autopilot's closed velocity loop per flavour (time constant, acceleration limit) as the emulated vehicles'
 TRACKER_ENABLED = False  # measured to slow the team: docs/tracker.md, "In the companion"
@@ -60,6 +63,7 @@ TRACKER_TAU_ARDUPILOT_S = 0.3
 TRACKER_A_MAX_PX4_M_S2 = 8.0
 TRACKER_A_MAX_ARDUPILOT_M_S2 = 8.0
 TRACKER_BUDGET_S = 0.025  # wall time per solve; a solve over it holds the plan's next velocity for that tick
+TRACKER_SOLVE_IN_THREAD = True  # real time: off the event loop (docs/tracker.md "In the companion")
 TRACKER_VELOCITY_WEIGHT = 0.05  # the MPC's own (companion.tracking.mpc.MpcWeights)
 #: a field radar's scan older than this at the step start is not used (s)
 RADAR_MAX_AGE_S = 1.0

@@ -19,17 +19,19 @@ import asyncio
 import time
 from collections import Counter
 from collections.abc import Callable
+from concurrent.futures import Future, ThreadPoolExecutor
 from typing import Any
 
 import numpy as np
 
 from companion.autopilot import AutopilotLink
+from companion.core.models import PointMassModel
 from companion.engage import Ack, EngageMachine, Phase, Telemetry
 from companion.mission import TrackerIn
 from companion.safety import Mode
 from companion.step.events import Adopt
 from companion.step.machine import StepMachine
-from companion.tracking.reference import follow_error
+from companion.tracking.reference import PlanProfile, follow_error
 from companion.tracking.tracker import PlanTracker, Setpoint
 
 EventFn = Callable[..., None]  # (category, text, severity=...)
@@ -46,7 +48,7 @@ class Flight:
         self._last_sent: float | None = None
         self._tasks: set[asyncio.Task[Any]] = set()
         self.track = FlightTracker(tracker if tracker is not None else TrackerIn(enabled=False), dt_s, lockstep,
-                                   machine.safety.limits, event)
+                                   machine.safety.limits, event, machine.ps.model)
 
     def _spawn(self, coro: Any) -> None:
         task = asyncio.get_running_loop().create_task(coro)
@@ -154,10 +156,20 @@ class FlightTracker:
 
     Off (`enabled = false`) or unavailable, `setpoint` is None and the supervisor checks the plan's next
     velocity as without it. The plan-following error at each step start is measured either way.
+
+    In real time with `solve_in_thread`, every call into the `PlanTracker` runs in order on one worker thread
+    (CasADi releases the GIL while it solves), so a solve never delays the event loop: each tick streams the
+    newest finished solve (made for a tick at most `STALE_S` ago, else the plan's next velocity) and starts the
+    next. In lock-step the solve stays inline: the setpoint sent right after a plan is adopted must be that plan's.
     """
 
-    def __init__(self, cfg: TrackerIn, dt_s: float, lockstep: bool, safety_limits: Any, event: EventFn) -> None:
+    STALE_S = 0.15  # a finished solve older than this (three 20 Hz ticks) is not streamed
+    LOCKSTEP_BUDGET_S = 1.0
+
+    def __init__(self, cfg: TrackerIn, dt_s: float, lockstep: bool, safety_limits: Any, event: EventFn,
+                 agent_model: PointMassModel | None = None) -> None:
         self.cfg, self.dt_s, self.lockstep, self.event = cfg, dt_s, lockstep, event
+        self.agent_model = agent_model  # the plans' model: its continuous motion is the reference
         self.safety_limits = safety_limits
         self.tracker: PlanTracker | None = None
         self._built_for: str | None = None
@@ -166,6 +178,22 @@ class FlightTracker:
         self.sources: Counter[str] = Counter()  # setpoints by source ("mpc", "hold: <why>") since take_log
         self.solve_ms: list[float] = []
         self.cpu_s = 0.0
+        self.threaded = bool(cfg.solve_in_thread) and not lockstep
+        self._pool: ThreadPoolExecutor | None = None
+        self._future: Future[tuple[Setpoint | None, float]] | None = None
+        self._latest: tuple[float, Setpoint] | None = None  # (tick it was solved for, result), threaded only
+        self._solved_for = 0.0
+
+    def _submit(self, fn: Callable[..., Any], *args: Any) -> Future[Any]:
+        if self._pool is None:
+            self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="plan-tracker")
+        return self._pool.submit(fn, *args)
+
+    @staticmethod
+    def _solve(tr: PlanTracker, now: float, x: Any) -> tuple[Setpoint | None, float]:
+        c0 = time.thread_time()
+        tsp = tr.setpoint(now, x)
+        return tsp, time.thread_time() - c0
 
     def _build(self, flavour: str) -> PlanTracker | None:
         if not self.cfg.enabled:
@@ -178,10 +206,14 @@ class FlightTracker:
         tau, a_max = self.cfg.loop(flavour)
         # lock-step: the bridge flies a whole step on the setpoint it has, so plan commands held per step
         weights = MpcWeights(velocity=self.cfg.velocity_weight)
+        # and simulated time stands while a solve runs, so its wall time costs nothing there: a budget of 1 s only
+        # catches a hung solve (the wall budget made lock-step runs differ by which solves the machine's load delayed)
         stages = dict(horizon=3, stage_s=self.dt_s, held_stages=True, knot_decay=0.01) if self.lockstep else {}
+        budget = max(self.cfg.budget_s, self.LOCKSTEP_BUDGET_S) if self.lockstep else self.cfg.budget_s
         w0 = time.monotonic()
         self.tracker = PlanTracker(TrackerConfig(model=LoopModel(tau_s=tau, a_max_m_s2=a_max),
-                                                 budget_s=self.cfg.budget_s, weights=weights, **stages),  # type: ignore[arg-type]
+                                                 budget_s=budget, weights=weights,
+                                                 agent_model=self.agent_model, **stages),  # type: ignore[arg-type]
                                    TrackerLimits.from_safety(self.safety_limits))
         self._built_for = flavour
         why = self.tracker.unavailable
@@ -203,10 +235,19 @@ class FlightTracker:
         self._last_plan = (t, positions)
         tr = self._build(flavour) if flavour is not None else None
         if tr is not None:
+            velocities = np.asarray(plan.velocities_enu, float)
             try:
-                tr.adopt(t, self.dt_s, state, positions, np.asarray(plan.velocities_enu, float))
+                if self.threaded:  # checked here, adopted in order on the tracker's thread
+                    PlanProfile.from_plan(t, self.dt_s, state, positions, velocities, self.agent_model)
+                    self._submit(tr.adopt, t, self.dt_s, state, positions, velocities)
+                else:
+                    tr.adopt(t, self.dt_s, state, positions, velocities)
             except ValueError as exc:  # the stream holds the plan's next velocity until the next plan
-                tr.drop()
+                if self.threaded:
+                    self._submit(tr.drop)
+                    self._latest = None
+                else:
+                    tr.drop()
                 self.event("error", f"plan tracker: plan of step {a.step} not adopted: {exc}", severity="warning")
 
     def setpoint(self, now: float, flavour: str, state: Any, position_time: float | None) -> Setpoint | None:
@@ -218,14 +259,32 @@ class FlightTracker:
         x = np.array(state, float)
         if not self.lockstep and position_time is not None:
             x[0:3] += min(max(0.0, now - position_time), 0.5) * x[3:6]
-        c0 = time.thread_time()
-        tsp = tr.setpoint(now, x)
-        self.cpu_s += time.thread_time() - c0
+        if not self.threaded:
+            tsp, cpu = self._solve(tr, now, x)
+            self._count(tsp, cpu)
+            return tsp
+        fut = self._future
+        if fut is not None and fut.done():
+            self._future = None
+            try:
+                tsp, cpu = fut.result()
+            except Exception as exc:  # noqa: BLE001 - a tracker bug must not stop the stream: hold v_{t+1}
+                self.event("error", f"plan tracker failed: {type(exc).__name__}: {exc}"[:300], severity="warning")
+                tsp, cpu = None, 0.0
+            self._count(tsp, cpu)
+            self._latest = None if tsp is None else (self._solved_for, tsp)
+        if self._future is None:
+            self._solved_for = now
+            self._future = self._submit(self._solve, tr, now, x)
+        latest = self._latest
+        return latest[1] if latest is not None and now - latest[0] <= self.STALE_S else None
+
+    def _count(self, tsp: Setpoint | None, cpu: float) -> None:
+        self.cpu_s += cpu
         if tsp is not None:
             self.sources["mpc" if tsp.source == "mpc" else f"hold: {tsp.reason.split(':')[0][:40]}"] += 1
             if tsp.solve_time_s > 0:
                 self.solve_ms.append(1e3 * tsp.solve_time_s)
-        return tsp
 
     def feedforward(self, tsp: Setpoint | None) -> bool:
         return tsp is not None and self.cfg.feedforward and not self.lockstep and tsp.source == "mpc" \

@@ -19,6 +19,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
+from companion.core.models import PointMassModel
 from companion.tracking.mpc import LoopModel, MpcSolution, MpcWeights, VelocityLoopMpc, shoot_held_command
 from companion.tracking.reference import PlanProfile
 
@@ -42,6 +43,9 @@ class TrackerConfig:
     #: weight of the plan's j-th boundary ahead: knot × knot_decay^j (below 1: the next boundary first, as when
     #: every plan is made from the state measured at its boundary and commands are held per step)
     knot_decay: float = 1.0
+    #: the agent model the plans are made with (`MissionIn.agent_model`): with "zoh" the reference is its
+    #: continuous motion; None or "euler": a cubic through the knots
+    agent_model: PointMassModel | None = None
 
     def __post_init__(self) -> None:
         if not (self.budget_s > 0 and math.isfinite(self.budget_s)):
@@ -113,7 +117,7 @@ class PlanTracker:
         Returns plan_follow_error_m: ‖p_vehicle − p_plan‖ of the plan flown so far at its boundary `t_plan`
         (the vehicle's position being `start_state`'s), or None when no earlier plan has a knot there.
         """
-        new = PlanProfile.from_plan(t_plan, dt_s, start_state, positions, velocities)
+        new = PlanProfile.from_plan(t_plan, dt_s, start_state, positions, velocities, self.config.agent_model)
         err = self.follow_error(t_plan, new.positions[0])
         self.profile, self._plan = new, new
         return err
@@ -161,9 +165,12 @@ class PlanTracker:
         for j, tk in enumerate(ahead):
             w += cfg.weights.knot * cfg.knot_decay ** j * np.maximum(0.0, 1.0 - np.abs(times - tk) / h)
         lo, hi = self._box(x[0:3], ref_p[-1])
-        u_prev = self._u_prev if self._u_prev is not None else x[3:6]
+        # held commands (lock-step): the solve depends on the state and the plan only, never on how many ticks the
+        # wall-time stream ran while simulated time stood (the smoothness term's last command, the warm start)
+        held = cfg.held_stages
+        u_prev = x[3:6] if held or self._u_prev is None else self._u_prev
         t0 = self._timer()
-        sol: MpcSolution = self._mpc.solve(x, ref_p, ref_v, w, u_prev, lo, hi, self.limits.v_max_m_s)
+        sol: MpcSolution = self._mpc.solve(x, ref_p, ref_v, w, u_prev, lo, hi, self.limits.v_max_m_s, warm=not held)
         elapsed = self._timer() - t0
         if not sol.ok or sol.commands is None or sol.velocities is None or sol.positions is None:
             return self._hold(hold, sol.status, elapsed)

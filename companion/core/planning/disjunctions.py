@@ -60,6 +60,8 @@ def reachable_position_box(
     """Outer boxes of positions and velocities at steps 1..T by interval propagation of the model's
     own Φ and Γ (x_{k+1} = Φ x_k + Γ u_k, |u| ≤ u_max, whichever discretisation the model uses).
 
+    p_{k+1} = p_k + `dt` v_k + `gamma_p` u_k (the model's Φ_pv and Γ_p), v_{k+1} = φ v_k + γ u_k.
+
     Returns (p_lo, p_hi, v_lo, v_hi), each (T, 3). Velocities are clipped to
     ±v_max; an empty velocity interval means no plan can meet the speed bound.
     """
