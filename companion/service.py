@@ -215,6 +215,10 @@ class Companion:
             asyncio.get_running_loop().call_later(0.001, self._tick_when_fresh, step, t, since)
             return
         self._step_marks["state_wait_s"] = time.monotonic() - since
+        # the mission clock moves with the step, not before: while the telemetry is awaited, the 20 Hz pass must not
+        # judge the last heartbeat (stamped on the old time) against the new one
+        if isinstance(self.clock, SimTime):
+            self.clock.set(t)
         self._tick(step, t)
 
     FRESH_WAIT_S = 0.25
@@ -227,8 +231,6 @@ class Companion:
             self._drop(exc.reason, key)
             return
         if isinstance(msg, schema.SimClock):
-            if isinstance(self.clock, SimTime):
-                self.clock.set(msg.sim_time_s)
             self._tick_when_fresh(msg.step, msg.sim_time_s, time.monotonic())
         elif isinstance(msg, schema.RadarScan):
             self._on_scan(msg)
