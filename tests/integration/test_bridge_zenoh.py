@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import queue
+import socket
 import subprocess
 import sys
 import time
@@ -119,9 +120,17 @@ def test_realtime_clock_runs_on_wall_time(tmp_path: Path) -> None:
     path = write_scenario(tmp_path / "r.toml", [(1, "px4", (0.0, 0.0, 0.0))], base, None, "", zenoh_port=zport,
                           mission=MISSION)
     got: queue.Queue[tuple[float, bytes]] = queue.Queue()
-    session = open_session(connect=[f"tcp/127.0.0.1:{zport}"])
     proc = subprocess.Popen([sys.executable, "-m", "companion.cli.main", "bridge", path, "--realtime", "--duration",
-                             "3"], cwd=Path(__file__).parent.parent.parent, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+                             "5"], cwd=Path(__file__).parent.parent.parent, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    # connect once the bridge listens: a session opened before would retry on Zenoh's back-off, which on a loaded
+    # machine can outlast the whole run
+    deadline = time.monotonic() + 30
+    while time.monotonic() < deadline and proc.poll() is None:
+        with socket.socket() as probe:
+            if probe.connect_ex(("127.0.0.1", zport)) == 0:
+                break
+        time.sleep(0.02)
+    session = open_session(connect=[f"tcp/127.0.0.1:{zport}"])
     try:
         sub = session.declare_subscriber(keys.sim_clock(MISSION),
                                          lambda s: got.put((time.monotonic(), s.payload.to_bytes())))
@@ -141,6 +150,7 @@ def test_realtime_clock_runs_on_wall_time(tmp_path: Path) -> None:
         out, _ = proc.communicate(timeout=30)
     assert proc.returncode == 0, out.decode()
     steps = [c.step for _, c in clocks]
-    assert steps[-1] == 3 and steps == list(range(steps[0], 4)) and all(c.mode == "realtime" for _, c in clocks)
+    assert len(steps) >= 3 and steps[-1] == 5 and steps == list(range(steps[0], 6)), steps
+    assert all(c.mode == "realtime" for _, c in clocks)
     gaps = np.diff([t for t, _ in clocks])
     assert np.all(gaps > 0.7) and np.all(gaps < 1.5), gaps  # one step per wall-clock second
