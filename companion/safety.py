@@ -229,7 +229,9 @@ class SafetySupervisor:
 
     def _select_mode(self, x: SafetyInputs) -> tuple[Mode, str]:
         t = self.timeouts
-        if x.last_heartbeat_time is None or x.now - x.last_heartbeat_time > t.heartbeat_timeout_s:
+        if x.last_heartbeat_time is None:
+            return Mode.STOPPED, "no autopilot heartbeat yet"
+        if x.now - x.last_heartbeat_time > t.heartbeat_timeout_s:
             return Mode.STOPPED, "autopilot heartbeat lost"
         if self._operator_mode is not None:
             return self._operator_mode, self._operator_reason
