@@ -33,10 +33,10 @@ endif
 demo: $(STAMP)
 	$(BIN)/trackjam sitl config/scenarios/demo.toml --out runs/demo --force
 
-# Two pytest workers, a test module per worker at a time: the integration tests spend most of their time waiting
-# on real processes, and each module binds its own ports, so two modules never clash
+# Two pytest workers: the integration tests spend most of their time waiting on real processes. Modules that bind
+# the same port ranges share a group and run in turn on one worker (tests/conftest.py)
 test: $(STAMP) chromium
-	$(BIN)/python -m pytest -q -n 2 --dist loadfile
+	$(BIN)/python -m pytest -q -n 2 --dist loadgroup
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache
