@@ -34,7 +34,8 @@ def test_a_companion_whose_log_disk_is_full_keeps_flying(tmp_path: Path) -> None
                   "agent 1 tracking on")
         st = team.status[1]
         events = [e for _, e in team.events if e.sender == "1" and e.text.startswith("log write failed")]
-        steps_done = len(team.done.get(1, []))
+        # the agent's own count (its status), not the step_done messages this test's late-joining observer saw
+        steps_done = 0 if st.last_step is None else st.last_step + 1
         alive = team.parts["companion1"].alive()
     assert alive and st.mode == "tracking" and steps_done >= 8
     assert len(events) == 1 and "No space left on device" in events[0].text, events
