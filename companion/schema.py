@@ -23,6 +23,7 @@ key                                from → to               payload
 ``alive/<id>``                     companion (liveliness)  (token, no payload)
 ``cmd/<id>``, ``cmd/all``          gcs → companion (query) :class:`Command` → :class:`CommandReply`
 ``sim/clock``                      bridge → all            :class:`SimClock`
+``sim/tick``                       bridge → companions     :class:`SimTick` (lock-step, inside a step)
 ``sim/radar/<id>``                 bridge → companion id   :class:`SimRadar`
 ``agent/<id>/radar_scan``          radar driver → id       :class:`RadarScan` (field radar, sensor frame)
 ``sim/truth/state``                bridge → recorder       :class:`SimTruth`
@@ -39,6 +40,10 @@ wall-time deadline for the step passes. ``sim/truth/**`` is never read by a comp
 The bridge publishes radar and truth of step k before the clock of step k, but samples on
 different keys may be delivered in either order: match ``sim/radar/<id>`` to the clock by
 its ``step`` field. Setpoints for step k must be sent over MAVLink before ``StepDone(k)``.
+Inside the step (``SimClock.setpoint_period_s`` set), the bridge flies to each multiple t of that
+period, sends the telemetry of t, publishes ``SimTick(step=k, substep=i, sim_time_s=t)`` and waits for
+``StepDone(step=k, substep=i)`` from the same companions, each sent after the setpoint for t: the
+setpoint stream within a step on simulated time, as the 20 Hz stream does on wall time.
 
 :func:`decode` validates and raises :class:`SchemaError` on anything bad (bytes
 that are not JSON, a wrong version, an unknown kind or field, a non-finite
@@ -231,6 +236,19 @@ class SimClock(_Message):
     dt_s: Annotated[float, Field(gt=0, allow_inf_nan=False)]
     mode: Literal["lockstep", "realtime"]
     final: bool = False  # the last step of the run
+    #: lock-step: the bridge asks for a setpoint at every multiple of this inside the step (`SimTick`);
+    #: None: it flies the whole step on the last setpoint it has
+    setpoint_period_s: Annotated[float, Field(gt=0, allow_inf_nan=False)] | None = None
+
+
+class SimTick(_Message):
+    """Lock-step, inside step k: the bridge has flown to t_k + i·period and waits for each companion's setpoint
+    for that time (`StepDone` with this `substep`), sent from the telemetry of t."""
+
+    kind: Literal["sim_tick"] = "sim_tick"
+    step: Step
+    substep: Annotated[int, Field(ge=1, le=10_000)]
+    sim_time_s: Time
 
 
 class SimRadar(_Message):
@@ -331,6 +349,7 @@ class StepDone(_Message):
     # SET_POSITION_TARGET_LOCAL_NED frames sent to the autopilot so far: the bridge integrates the step only once
     # its vehicle has read them (a pty hands bytes over asynchronously, after the Zenoh message may have arrived)
     setpoints_sent: Annotated[int, Field(ge=0)] | None = None
+    substep: Annotated[int, Field(ge=0, le=10_000)] = 0  # ≥ 1: the answer to that `SimTick` of the step
 
 
 class SimFault(_Message):
@@ -344,8 +363,8 @@ class SimFault(_Message):
 
 
 Message = Annotated[
-    Union[Estimate, Plan, Status, Event, Command, CommandReply, SimClock, SimRadar, SimTruth, SimTruthEvents,
-          StepDone, SimFault, RadarScan],
+    Union[Estimate, Plan, Status, Event, Command, CommandReply, SimClock, SimTick, SimRadar, SimTruth,
+          SimTruthEvents, StepDone, SimFault, RadarScan],
     Field(discriminator="kind"),
 ]
 _ADAPTER: TypeAdapter[Any] = TypeAdapter(Message)
@@ -412,14 +431,14 @@ _KEY_RE = re.compile(
     r"^trackjam/(?P<mission>[A-Za-z0-9_-]{1,64})/(?:"
     r"agent/(?P<agent>[0-9]+)/(?P<topic>estimate|plan|status|event|radar_scan)"
     r"|sim/(?P<simtopic>radar|step_done|fault)/(?P<simid>[0-9]+)"
-    r"|sim/(?P<simflat>clock|truth/state|truth/events)"
+    r"|sim/(?P<simflat>clock|tick|truth/state|truth/events)"
     r"|cmd/(?P<cmd>[0-9]+|all)"
     r"|alive/(?P<alive>[0-9]+))$"
 )
 _KEY_KIND: dict[str, type[_Message]] = {
     "estimate": Estimate, "plan": Plan, "status": Status, "event": Event, "radar_scan": RadarScan,
     "radar": SimRadar, "step_done": StepDone, "fault": SimFault,
-    "clock": SimClock, "truth/state": SimTruth, "truth/events": SimTruthEvents,
+    "clock": SimClock, "tick": SimTick, "truth/state": SimTruth, "truth/events": SimTruthEvents,
 }
 
 
@@ -484,6 +503,10 @@ class keys:
     @staticmethod
     def sim_clock(mission: str) -> str:
         return f"{keys._m(mission)}/sim/clock"
+
+    @staticmethod
+    def sim_tick(mission: str) -> str:
+        return f"{keys._m(mission)}/sim/tick"
 
     @staticmethod
     def sim_radar(mission: str, agent_id: int) -> str:
@@ -557,7 +580,7 @@ def check_key(key: str, msg: _Message) -> None:
     elif isinstance(msg, SimFault):
         if msg.agent_id != ident or msg.sender != "harness":
             raise SchemaError(f"fault for agent {msg.agent_id} from {msg.sender!r} on the key of agent {ident}", key)
-    elif isinstance(msg, (SimClock, SimTruth, SimTruthEvents)):
+    elif isinstance(msg, (SimClock, SimTick, SimTruth, SimTruthEvents)):
         if msg.sender != "bridge":
             raise SchemaError(f"{msg.kind} from {msg.sender!r}, not the bridge", key)
     elif msg.sender != str(ident):

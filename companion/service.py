@@ -17,6 +17,7 @@ import json
 import logging
 import time
 from collections import Counter
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -68,6 +69,7 @@ class Companion:
                                    np.random.default_rng(np.random.SeedSequence([cfg.seed, self.id])))
         self.dropped: Counter[str] = Counter()  # refused at decode and refused commands, by reason
         self.received = 0  # Zenoh samples handed to _on_sample (per-step count in the log)
+        self.substep_wait_s: list[float] = []  # lock-step: telemetry waits of the substeps answered since the last log
         self.link: AutopilotLink | None = None
         self.flight: Flight | None = None
         self.last_step_duration: float | None = None
@@ -123,6 +125,8 @@ class Companion:
             self._handles.append(s.declare_subscriber(K.agent_all(self.m, topic), to_loop(loop, self._on_sample),
                                                       allowed_origin=zenoh.Locality.REMOTE))
         self._handles.append(s.declare_subscriber(K.sim_clock(self.m), to_loop(loop, self._on_sample)))
+        if self.sim_clock and self.cfg.lockstep:  # the bridge's substeps: the setpoint stream inside a step
+            self._handles.append(s.declare_subscriber(K.sim_tick(self.m), to_loop(loop, self._on_sample)))
         if self.cfg.radar_source == "sim":
             self._handles.append(s.declare_subscriber(K.sim_radar(self.m, self.id), to_loop(loop, self._on_sample)))
         elif self.cfg.radar_source == "zenoh":  # any radar driver on this drone, publishing under our id
@@ -205,23 +209,44 @@ class Companion:
         assert self.link is not None
         self._feed(Tick(step, t, self.wait_clock.now(), self.link.state.state_enu))
 
-    def _tick_when_fresh(self, step: int, t: float, since: float) -> None:
-        """Lock-step: the step starts from the autopilot's telemetry of the step's own sim time. The bridge sends it
-        before the clock sample, but it can be read after it; so wait for it (at most `FRESH_WAIT_S` of wall time,
-        then start from what there is): a plan made from a state one step old sends a tracked vehicle back."""
+    def _when_fresh(self, t: float, since: float, then: Callable[[float], None]) -> None:
+        """Lock-step: run `then(waited_s)` once the autopilot's telemetry of sim time t is in. The bridge sends it
+        before the clock or tick sample, but it can be read after it; so wait for it (at most `FRESH_WAIT_S` of wall
+        time, then go on with what there is): a plan or setpoint made from a state one step old sends a tracked
+        vehicle back. The mission clock moves to t then, not before: while the telemetry is awaited, the 20 Hz pass
+        must not judge the last heartbeat (stamped on the old time) against the new one."""
         boot = self.link.position_boot_s if self.link is not None else None
         if (self.sim_clock and self.cfg.lockstep and boot is not None and boot < t - 0.02
                 and time.monotonic() - since < self.FRESH_WAIT_S):
-            asyncio.get_running_loop().call_later(0.001, self._tick_when_fresh, step, t, since)
+            asyncio.get_running_loop().call_later(0.001, self._when_fresh, t, since, then)
             return
-        self._step_marks["state_wait_s"] = time.monotonic() - since
-        # the mission clock moves with the step, not before: while the telemetry is awaited, the 20 Hz pass must not
-        # judge the last heartbeat (stamped on the old time) against the new one
         if isinstance(self.clock, SimTime):
             self.clock.set(t)
-        self._tick(step, t)
+        then(time.monotonic() - since)
 
     FRESH_WAIT_S = 0.25
+
+    def _on_clock(self, msg: schema.SimClock) -> None:
+        if self.flight is not None:
+            self.flight.set_exchange(msg.setpoint_period_s if self.cfg.lockstep else None)
+
+        def start(waited: float) -> None:
+            self._step_marks["state_wait_s"] = waited
+            self._tick(msg.step, msg.sim_time_s)
+        self._when_fresh(msg.sim_time_s, time.monotonic(), start)
+
+    def _on_substep(self, msg: schema.SimTick) -> None:
+        """The bridge waits inside a lock-step step: stream the setpoint for its time, then say so (`StepDone`
+        with the substep and the setpoints sent, which the bridge lets its vehicle read before it flies on)."""
+        def answer(waited: float) -> None:
+            self.substep_wait_s.append(waited)
+            if self.flight is not None:
+                self.flight.tick()
+            t = msg.sim_time_s
+            self._put("step_done", schema.StepDone(sender=str(self.id), time_pertaining=t, time_sent=t, step=msg.step,
+                                                   substep=msg.substep,
+                                                   setpoints_sent=self.link.setpoints_sent if self.link else None))
+        self._when_fresh(msg.sim_time_s, time.monotonic(), answer)
 
     def _on_sample(self, key: str, data: bytes, is_put: bool) -> None:
         self.received += 1
@@ -231,7 +256,9 @@ class Companion:
             self._drop(exc.reason, key)
             return
         if isinstance(msg, schema.SimClock):
-            self._tick_when_fresh(msg.step, msg.sim_time_s, time.monotonic())
+            self._on_clock(msg)
+        elif isinstance(msg, schema.SimTick):
+            self._on_substep(msg)
         elif isinstance(msg, schema.RadarScan):
             self._on_scan(msg)
         elif isinstance(msg, STEP_MESSAGES):
@@ -333,6 +360,10 @@ class Companion:
                 rec["process_cpu_s"] = cpu - self._cpu_mark
             self._cpu_mark = cpu
             rec["received"] = self.received - self._received_mark
+            if self.substep_wait_s:  # the previous step's substeps (they come after its step_done)
+                rec["substeps"] = len(self.substep_wait_s)
+                rec["substep_wait_max_s"] = round(max(self.substep_wait_s), 6)
+                self.substep_wait_s = []
             self._received_mark = self.received
             if self.flight is not None:
                 rec.update(self.flight.take_gaps())

@@ -10,12 +10,14 @@ to the autopilot link. Mode commands may retry for seconds, so they run as tasks
 The plan tracker (`companion.tracking.tracker`, docs/tracker.md) turns each adopted plan into the
 setpoint at each tick; the supervisor checks it like any other, and without the tracker (off, not
 built, a failed or overrun solve) the stream holds the plan's next velocity v_{t+1}. In lock-step
-SITL the bridge flies a whole step on the last setpoint it has, so the tracker's commands there are
-held per step (stage Δt) and velocity only.
+SITL the bridge asks for a setpoint at each substep (`schema.SimTick`, `Flight.set_exchange`), and
+the tracker runs as in real time on simulated time; a bridge that flies a whole step on the last
+setpoint it has (`exchange_setpoints = false`) gets commands held per step (stage Δt), velocity only.
 """
 from __future__ import annotations
 
 import asyncio
+import math
 import time
 from collections import Counter
 from collections.abc import Callable
@@ -49,6 +51,10 @@ class Flight:
         self._tasks: set[asyncio.Task[Any]] = set()
         self.track = FlightTracker(tracker if tracker is not None else TrackerIn(enabled=False), dt_s, lockstep,
                                    machine.safety.limits, event, machine.ps.model)
+
+    def set_exchange(self, period_s: float | None) -> None:
+        """Lock-step: the bridge's setpoint period inside a step (`SimClock.setpoint_period_s`; None: none)."""
+        self.track.set_exchange(period_s)
 
     def _spawn(self, coro: Any) -> None:
         task = asyncio.get_running_loop().create_task(coro)
@@ -160,7 +166,10 @@ class FlightTracker:
     In real time with `solve_in_thread`, every call into the `PlanTracker` runs in order on one worker thread
     (CasADi releases the GIL while it solves), so a solve never delays the event loop: each tick streams the
     newest finished solve (made for a tick at most `STALE_S` ago, else the plan's next velocity) and starts the
-    next. In lock-step the solve stays inline: the setpoint sent right after a plan is adopted must be that plan's.
+    next. In lock-step the solve stays inline (the setpoint sent right after a plan is adopted must be that
+    plan's), depends on the plan, the time and the state only, and is made once per (plan, time, state): the
+    wall-time ticks while simulated time stands repeat it. With the bridge's substeps (`set_exchange`) the MPC
+    is the real-time one on the substep's stages; without them commands are held per step.
     """
 
     STALE_S = 0.15  # a finished solve older than this (three 20 Hz ticks) is not streamed
@@ -183,6 +192,19 @@ class FlightTracker:
         self._future: Future[tuple[Setpoint | None, float]] | None = None
         self._latest: tuple[float, Setpoint] | None = None  # (tick it was solved for, result), threaded only
         self._solved_for = 0.0
+        self.exchange_s: float | None = None  # lock-step: the bridge's setpoint period inside a step
+        self._plans = 0  # plans adopted: the lock-step cache's key
+        self._cache: tuple[tuple[Any, ...], Setpoint | None] | None = None
+
+    @property
+    def held(self) -> bool:
+        """Lock-step without substeps: the bridge flies the whole step on one command."""
+        return self.lockstep and self.exchange_s is None
+
+    def set_exchange(self, period_s: float | None) -> None:
+        if period_s != self.exchange_s:
+            self.exchange_s = period_s
+            self._built_for, self._cache = None, None  # rebuilt for the new stages at the next setpoint
 
     def _submit(self, fn: Callable[..., Any], *args: Any) -> Future[Any]:
         if self._pool is None:
@@ -208,7 +230,12 @@ class FlightTracker:
         weights = MpcWeights(velocity=self.cfg.velocity_weight)
         # and simulated time stands while a solve runs, so its wall time costs nothing there: a budget of 1 s only
         # catches a hung solve (the wall budget made lock-step runs differ by which solves the machine's load delayed)
-        stages = dict(horizon=3, stage_s=self.dt_s, held_stages=True, knot_decay=0.01) if self.lockstep else {}
+        stages: dict[str, Any] = {}
+        if self.held:
+            stages = dict(horizon=3, stage_s=self.dt_s, held_stages=True, knot_decay=0.01)
+        elif self.lockstep and self.exchange_s is not None:  # the real-time MPC on the substeps' stages
+            stages = dict(horizon=max(1, math.ceil(1.5 / self.exchange_s - 1e-9)), stage_s=self.exchange_s,
+                          stateless=True)
         budget = max(self.cfg.budget_s, self.LOCKSTEP_BUDGET_S) if self.lockstep else self.cfg.budget_s
         w0 = time.monotonic()
         self.tracker = PlanTracker(TrackerConfig(model=LoopModel(tau_s=tau, a_max_m_s2=a_max),
@@ -233,6 +260,7 @@ class FlightTracker:
             t0, before = self._last_plan
             self._follow_error = follow_error(t0, self.dt_s, before, t, state[0:3])
         self._last_plan = (t, positions)
+        self._plans += 1
         tr = self._build(flavour) if flavour is not None else None
         if tr is not None:
             velocities = np.asarray(plan.velocities_enu, float)
@@ -259,9 +287,15 @@ class FlightTracker:
         x = np.array(state, float)
         if not self.lockstep and position_time is not None:
             x[0:3] += min(max(0.0, now - position_time), 0.5) * x[3:6]
+        if self.lockstep:
+            key = (self._plans, now, x.tobytes())
+            if self._cache is not None and self._cache[0] == key:
+                return self._cache[1]
         if not self.threaded:
             tsp, cpu = self._solve(tr, now, x)
             self._count(tsp, cpu)
+            if self.lockstep:
+                self._cache = (key, tsp)
             return tsp
         fut = self._future
         if fut is not None and fut.done():
@@ -287,7 +321,7 @@ class FlightTracker:
                 self.solve_ms.append(1e3 * tsp.solve_time_s)
 
     def feedforward(self, tsp: Setpoint | None) -> bool:
-        return tsp is not None and self.cfg.feedforward and not self.lockstep and tsp.source == "mpc" \
+        return tsp is not None and self.cfg.feedforward and not self.held and tsp.source == "mpc" \
             and tsp.feedforward_velocity_enu_m_s is not None and tsp.acceleration_enu_m_s2 is not None
 
     def velocity(self, tsp: Setpoint | None) -> Any:

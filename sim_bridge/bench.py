@@ -2,8 +2,8 @@
 
 The bridge runs in this process; a minimal setpoint sender (``python -m sim_bridge.bench feeder``)
 runs as a separate process and stands in for N companions: it holds N liveliness tokens, and on
-every ``sim/clock`` sends each vehicle one velocity setpoint over UDP and reports ``step_done``
-for every agent. Vehicles start airborne (PX4, offboard). Figures are printed, never asserted.
+every ``sim/clock`` and ``sim/tick`` sends each vehicle one velocity setpoint over UDP and reports
+``step_done`` (with the tick's substep) for every agent. Vehicles start airborne (PX4, offboard). Figures are printed, never asserted.
 """
 from __future__ import annotations
 
@@ -152,7 +152,8 @@ def feeder_main(argv: list[str]) -> int:
         encoders.append((M.MAVLink(sink, 200 + k % 50, M.MAV_COMP_ID_ONBOARD_COMPUTER), sink))
     clocks: queue.Queue[bytes] = queue.Queue()
     session = open_session(connect=[a.zenoh])
-    sub = session.declare_subscriber(keys.sim_clock("bench"), lambda s: clocks.put(s.payload.to_bytes()))
+    subs = [session.declare_subscriber(k, lambda s: clocks.put(s.payload.to_bytes()))
+            for k in (keys.sim_clock("bench"), keys.sim_tick("bench"))]  # a step's start and its substeps
     tokens = [session.liveliness().declare_token(keys.alive("bench", k + 1)) for k in range(a.n)]
     mask = 0b0000_1111_1100_0111
     steps = 0
@@ -160,14 +161,15 @@ def feeder_main(argv: list[str]) -> int:
     try:
         while True:
             try:
-                msg = schema.decode(clocks.get(timeout=30), schema.SimClock)
+                msg = schema.decode(clocks.get(timeout=30))
             except queue.Empty:
                 break
+            substep = msg.substep if isinstance(msg, schema.SimTick) else 0
             for k, (mav, sink) in enumerate(encoders):
                 sysid = k + 1
                 mav.set_position_target_local_ned_send(0, sysid, 1, M.MAV_FRAME_LOCAL_NED, mask, 0, 0, 0,
                                                        1.0 + 0.1 * (k % 5), 0.5, 0, 0, 0, 0, 0, 0)
-                if msg.step == 0:
+                if msg.step == 0 and not substep:
                     mav.command_long_send(sysid, 1, M.MAV_CMD_DO_SET_MODE, 0, 1, 6, 0, 0, 0, 0, 0)
                 for f in sink.frames:
                     socks[k].sendto(f, ("127.0.0.1", a.bridge_base + k))
@@ -179,15 +181,18 @@ def feeder_main(argv: list[str]) -> int:
                         break
             for k in range(a.n):
                 done = schema.StepDone(sender=str(k + 1), step=msg.step, time_pertaining=msg.sim_time_s,
-                                       time_sent=msg.sim_time_s)
+                                       time_sent=msg.sim_time_s, substep=substep)
                 session.put(keys.step_done("bench", k + 1), schema.encode(done))
+            if substep:
+                continue
             steps += 1
-            if msg.final:
+            if isinstance(msg, schema.SimClock) and msg.final:
                 break
     finally:
         for t in tokens:
             t.undeclare()
-        sub.undeclare()
+        for sub in subs:
+            sub.undeclare()
         session.close()
         for s in socks:
             s.close()

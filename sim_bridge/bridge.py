@@ -4,8 +4,11 @@ Lock-step (default): at step k the bridge publishes ``sim/radar/<id>``, ``sim/tr
 then ``sim/clock`` (step k, t_k = kΔt). It then waits until every live companion
 (liveliness ``alive/<id>``) has published ``sim/step_done/<id>`` for step k, or until the
 wall-time deadline passes, and integrates vehicles and target from t_k to t_{k+1} in
-substeps (physics and telemetry on simulation time). MAVLink input that arrives while
-it waits is stamped t_k. ``realtime``: simulation time is wall time since start; physics
+substeps (physics and telemetry on simulation time). With ``exchange_setpoints`` (the default)
+it stops at every substep boundary t inside the step, publishes ``sim/tick`` after the telemetry
+of t and waits for each of the step's companions to answer it (``step_done`` with that substep),
+having sent its setpoint for t: the companions' setpoint stream within the step, on simulated
+time. MAVLink input that arrives while it waits is stamped with the time it waits at. ``realtime``: simulation time is wall time since start; physics
 runs at 50 Hz and steps fall on multiples of Δt.
 """
 from __future__ import annotations
@@ -52,6 +55,7 @@ class BridgeStats:
     wall_time_s: float = 0.0
     cpu_time_s: float = 0.0
     deadline_misses: int = 0
+    substep_deadline_misses: int = 0
     setpoint_waits_timed_out: int = 0
     step_done_received: int = 0
     dropped_messages: int = 0
@@ -155,7 +159,8 @@ class Bridge:
         self._subs: list[Any] = []
         self._live: set[int] = set()
         self._recorder_alive = False
-        self._done: dict[int, int] = {}
+        self._done: dict[int, tuple[int, int]] = {}  # per agent: the latest (step, substep) it reported
+        self._substep = 0  # lock-step: the substep of this step the bridge waits at (0: the step's start)
         self._setpoints_sent: dict[int, int] = {}  # per agent, from its step_done (lock-step hand-over)
         self._step_members: set[int] = set()  # companions alive when this step's clock went out
         self._progress = asyncio.Event()
@@ -219,6 +224,7 @@ class Bridge:
                                      tls_name="bridge", mission=m)
         s = self._session
         self._pubs["clock"] = s.declare_publisher(keys.sim_clock(m))
+        self._pubs["tick"] = s.declare_publisher(keys.sim_tick(m))
         self._pubs["truth"] = s.declare_publisher(keys.sim_truth_state(m))
         self._pubs["events"] = s.declare_publisher(keys.sim_truth_events(m))
         for sv in self.vehicles:
@@ -271,8 +277,11 @@ class Bridge:
         if msg.step > self.step:  # a step not yet run cannot be done: spoofed or corrupt
             self._drop(f"future step: step_done {msg.step} during step {self.step}", key)
             return
+        if msg.step == self.step and msg.substep > self._substep:
+            self._drop(f"future substep: step_done {msg.step}.{msg.substep} during {self.step}.{self._substep}", key)
+            return
         agent = int(msg.sender)
-        self._done[agent] = max(self._done.get(agent, -1), msg.step)
+        self._done[agent] = max(self._done.get(agent, (-1, 0)), (msg.step, msg.substep))
         if msg.setpoints_sent is not None:
             self._setpoints_sent[agent] = max(self._setpoints_sent.get(agent, 0), msg.setpoints_sent)
         self.stats.step_done_received += 1
@@ -308,11 +317,11 @@ class Bridge:
             log.warning("companion %d left", ident)
         self._progress.set()
 
-    def all_done(self, step: int) -> bool:
-        """Every companion that was live when step's clock went out and still is has reported it.
+    def all_done(self, step: int, substep: int = 0) -> bool:
+        """Every companion that was live when step's clock went out and still is has reported it (its substep).
 
         One that joins mid-step did not get this step's clock: it is waited for from the next step on."""
-        return all(self._done.get(i, -1) >= step for i in self._live & self._step_members)
+        return all(self._done.get(i, (-1, 0)) >= (step, substep) for i in self._live & self._step_members)
 
     # ------------------------------------------------------------------ step outputs
     def _agent_positions(self) -> tuple[dict[int, np.ndarray], dict[int, bool]]:
@@ -348,7 +357,15 @@ class Bridge:
             jammed_seconds=truth.jammed_seconds, **common)))
         self._pubs["clock"].put(schema.encode(schema.SimClock(
             step=truth.step, sim_time_s=self.sim_time, dt_s=self.sc.dt_s,
-            mode="realtime" if self.realtime else "lockstep", final=final, **common)))
+            mode="realtime" if self.realtime else "lockstep", final=final,
+            setpoint_period_s=self._exchange_period(), **common)))
+
+    def _exchange_period(self) -> float | None:
+        """Lock-step with `exchange_setpoints`: the substep period at which setpoints are asked for (else None)."""
+        ls = self.sc.bridge.lockstep
+        if self.realtime or not ls.exchange_setpoints:
+            return None
+        return self.sc.dt_s / max(1, math.ceil(self.sc.dt_s / ls.substep_s - 1e-9))
 
     def _publish_radar(self, step: int, t: float, readings: tuple[RadarReading, ...]) -> None:
         if self._session is None:
@@ -466,22 +483,44 @@ class Bridge:
             if t0 + dt > self.sc.start_s + 1e-9:  # held until released (SITL warm-up)
                 self.target.advance(control, bool(truth.jamming))
             p1 = self.target.state[:3].copy()
+            exchange = self._exchange_period() is not None and self._session is not None
             for i in range(1, n_sub + 1):
                 self.sim_time = t0 + dt * i / n_sub
                 self.physics(self.sim_time)
                 self._radar_between_steps(self.sim_time, p0 + (p1 - p0) * i / n_sub)
+                if exchange and i < n_sub:
+                    await self._exchange(i)
+            self._substep = 0
             self.step += 1
             self.sim_time = self.step * dt
 
-    async def _wait_step_done(self, step: int) -> None:
-        deadline = self._wall() + self.sc.bridge.lockstep.deadline_s
-        while not self.all_done(step) and not self._stop.is_set():
+    async def _exchange(self, substep: int) -> None:
+        """Inside the step at substep `substep`: ask the step's companions for their setpoints for now (the
+        telemetry of now went out in `physics`), wait for their answers and for the setpoints themselves."""
+        self._substep = substep
+        now = max(self.now(), 0.0)
+        self._pubs["tick"].put(schema.encode(schema.SimTick(sender="bridge", time_pertaining=self.sim_time,
+                                                            time_sent=now, step=self.step, substep=substep,
+                                                            sim_time_s=self.sim_time)))
+        await self._wait_step_done(self.step, substep)
+        await _drain_pending_io()
+        await self._wait_setpoints()
+
+    async def _wait_step_done(self, step: int, substep: int = 0) -> None:
+        ls = self.sc.bridge.lockstep
+        deadline = self._wall() + (ls.substep_deadline_s if substep else ls.deadline_s)
+        while not self.all_done(step, substep) and not self._stop.is_set():
             self._progress.clear()
             remaining = deadline - self._wall()
             if remaining <= 0:
-                self.stats.deadline_misses += 1
-                log.warning("step %d: deadline passed, missing %s", step,
-                            sorted(i for i in self._live if self._done.get(i, -1) < step))
+                missing = sorted(i for i in self._live & self._step_members
+                                 if self._done.get(i, (-1, 0)) < (step, substep))
+                if substep:
+                    self.stats.substep_deadline_misses += 1
+                    log.warning("step %d.%d: substep deadline passed, missing %s", step, substep, missing)
+                else:
+                    self.stats.deadline_misses += 1
+                    log.warning("step %d: deadline passed, missing %s", step, missing)
                 return
             try:
                 await asyncio.wait_for(self._progress.wait(), remaining)

@@ -83,7 +83,8 @@ async def _main(bridge: "Bridge", duration: float | None) -> int:
                   f"{sv.links.framer.frames} frames, {sv.endpoint.received['SET_POSITION_TARGET_LOCAL_NED']} setpoints, "
                   f"{sv.links.framer.skipped} bytes skipped", flush=True)
     print(f"bridge: {stats.steps} steps, {stats.sim_time_s:.1f} s simulated in {stats.wall_time_s:.2f} s wall "
-          f"({stats.cpu_time_s:.2f} s CPU), deadline misses {stats.deadline_misses}, "
+          f"({stats.cpu_time_s:.2f} s CPU), deadline misses {stats.deadline_misses} "
+          f"(substeps {stats.substep_deadline_misses}), "
           f"setpoint waits timed out {stats.setpoint_waits_timed_out}, "
           f"rejected MAVLink {dict(stats.rejected)}, rejected Zenoh {dict(stats.dropped)}", flush=True)
     return 0

@@ -84,6 +84,11 @@ class LockstepIn(Strict):
 
     deadline_s: Annotated[float, Field(gt=0, le=600)] = 5.0  # wall time per step before advancing without the missing
     substep_s: Annotated[float, Field(gt=0, le=1)] = 0.1  # physics + telemetry period inside a step (sim time)
+    #: at every substep inside a step, send its telemetry and wait for each companion's setpoint for it
+    #: (`SimTick`, schema.py): the setpoint stream within the step, as on wall time; false: fly the whole step
+    #: on the setpoint the companion sent before its step_done
+    exchange_setpoints: bool = True
+    substep_deadline_s: Annotated[float, Field(gt=0, le=60)] = 1.0  # wall time per substep before flying on
     wait_for_companions: Annotated[int, Field(ge=0)] = 0  # hold step 0 until this many are alive
     wait_for_recorder: bool = False  # and until a recorder is subscribed (so a run's recording starts at step 0)
     start_timeout_s: Positive = 60.0  # longest wait for the companions (and recorder) before step 0

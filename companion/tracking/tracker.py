@@ -40,6 +40,9 @@ class TrackerConfig:
     #: the autopilot holds each command for a whole stage (lock-step SITL: stage = Δt): the first command is
     #: corrected by shooting over the loop model with its acceleration limit (`mpc.shoot_held_command`)
     held_stages: bool = False
+    #: each solve from the state and the plan only (lock-step SITL): no warm start, the smoothness term's last
+    #: command is the vehicle's velocity, so the wall-time ticks while simulated time stands change nothing
+    stateless: bool = False
     #: weight of the plan's j-th boundary ahead: knot × knot_decay^j (below 1: the next boundary first, as when
     #: every plan is made from the state measured at its boundary and commands are held per step)
     knot_decay: float = 1.0
@@ -165,12 +168,13 @@ class PlanTracker:
         for j, tk in enumerate(ahead):
             w += cfg.weights.knot * cfg.knot_decay ** j * np.maximum(0.0, 1.0 - np.abs(times - tk) / h)
         lo, hi = self._box(x[0:3], ref_p[-1])
-        # held commands (lock-step): the solve depends on the state and the plan only, never on how many ticks the
-        # wall-time stream ran while simulated time stood (the smoothness term's last command, the warm start)
-        held = cfg.held_stages
-        u_prev = x[3:6] if held or self._u_prev is None else self._u_prev
+        # lock-step: the solve depends on the state and the plan only, never on how many ticks the wall-time
+        # stream ran while simulated time stood (the smoothness term's last command, the warm start)
+        stateless = cfg.stateless or cfg.held_stages
+        u_prev = x[3:6] if stateless or self._u_prev is None else self._u_prev
         t0 = self._timer()
-        sol: MpcSolution = self._mpc.solve(x, ref_p, ref_v, w, u_prev, lo, hi, self.limits.v_max_m_s, warm=not held)
+        sol: MpcSolution = self._mpc.solve(x, ref_p, ref_v, w, u_prev, lo, hi, self.limits.v_max_m_s,
+                                           warm=not stateless)
         elapsed = self._timer() - t0
         if not sol.ok or sol.commands is None or sol.velocities is None or sol.positions is None:
             return self._hold(hold, sol.status, elapsed)

@@ -87,7 +87,7 @@ class Team:
         with self.lock:
             if isinstance(msg, schema.SimClock):
                 self.clock_steps.append(msg.step)
-            elif isinstance(msg, schema.StepDone):
+            elif isinstance(msg, schema.StepDone) and not msg.substep:  # a step's, not a substep's answer
                 self.done.setdefault(int(msg.sender), []).append((msg.step, time.monotonic()))
             elif isinstance(msg, schema.Status):
                 self.status[int(msg.sender)] = msg

@@ -1,4 +1,4 @@
-"""The bridge process on a real Zenoh session (loopback, scouting off): lock-step clock, radar, truth."""
+"""The bridge process on a real Zenoh session (loopback, scouting off): lock-step clock, substeps, radar, truth."""
 from __future__ import annotations
 
 import queue
@@ -37,7 +37,8 @@ def test_lockstep_clock_radar_truth(tmp_path: Path) -> None:
     session = open_session(connect=[f"tcp/127.0.0.1:{zport}"])
     try:
         subs = [session.declare_subscriber(k, lambda s: got.put((str(s.key_expr), s.payload.to_bytes())))
-                for k in (keys.sim_clock(MISSION), f"trackjam/{MISSION}/sim/radar/*", keys.sim_truth_all(MISSION))]
+                for k in (keys.sim_clock(MISSION), keys.sim_tick(MISSION), f"trackjam/{MISSION}/sim/radar/*",
+                          keys.sim_truth_all(MISSION))]
         token = session.liveliness().declare_token(keys.alive(MISSION, 1))
         clocks: list[schema.SimClock] = []
         radar: dict[tuple[int, int], schema.SimRadar] = {}
@@ -46,6 +47,8 @@ def test_lockstep_clock_radar_truth(tmp_path: Path) -> None:
         events: list[schema.SimTruthEvents] = []
         deadline = time.monotonic() + 60
         held_once = False
+        ticks: list[schema.SimTick] = []
+        tick_held = False
 
         def keep(m: object) -> None:
             # radar/truth of step k may arrive before or after the clock of step k (different keys)
@@ -66,7 +69,24 @@ def test_lockstep_clock_radar_truth(tmp_path: Path) -> None:
                     break
                 continue
             msg = schema.decode_from(key, data)  # validates and checks the key/sender
-            if not isinstance(msg, schema.SimClock):
+            if isinstance(msg, schema.SimTick):
+                ticks.append(msg)
+                if (msg.step, msg.substep) == (3, 4) and not tick_held:
+                    # inside the step too: no further substep and no next step until this one is answered
+                    tick_held = True
+                    t0 = time.monotonic()
+                    while time.monotonic() - t0 < 0.5:
+                        try:
+                            k2, d2 = got.get(timeout=0.1)
+                        except queue.Empty:
+                            continue
+                        m2 = schema.decode_from(k2, d2)
+                        assert not isinstance(m2, (schema.SimTick, schema.SimClock)), f"bridge went on: {m2}"
+                        keep(m2)
+                done = schema.StepDone(sender="1", step=msg.step, substep=msg.substep, time_pertaining=msg.sim_time_s,
+                                       time_sent=msg.sim_time_s)
+                session.put(keys.step_done(MISSION, 1), schema.encode(done))
+            elif not isinstance(msg, schema.SimClock):
                 keep(msg)
             else:
                 clocks.append(msg)
@@ -90,6 +110,10 @@ def test_lockstep_clock_radar_truth(tmp_path: Path) -> None:
         assert [c.step for c in clocks] == list(range(7)) and clocks[-1].final
         assert [c.sim_time_s for c in clocks] == [float(k) for k in range(7)]
         assert all(c.mode == "lockstep" for c in clocks)
+        # substeps of 0.1 s: a tick at every one inside each of the 6 flown steps, in order, none at a step's start
+        assert all(c.setpoint_period_s == pytest.approx(0.1) for c in clocks)
+        assert [(t.step, t.substep) for t in ticks] == [(k, i) for k in range(6) for i in range(1, 10)]
+        assert all(abs(t.sim_time_s - (t.step + 0.1 * t.substep)) < 1e-9 for t in ticks)
         r0 = radar[(0, 1)]
         assert r0.detected and r0.measurement is not None and abs(r0.measurement[0] - 5.0) < 3.0
         assert all(not radar[(k, 2)].detected and radar[(k, 2)].measurement is None for k in range(7))

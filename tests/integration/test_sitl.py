@@ -50,6 +50,13 @@ def test_short_sitl_run_tracks_and_report_rebuilds(tmp_path):
     lines = [l for l in proc.stderr.splitlines() if l.startswith("step ")]
     assert [int(l.split()[1].split("/")[0]) for l in lines] == list(range(s["steps"])), lines
     assert f"bridge: {5 + s['steps']} steps" in (run / "logs" / "bridge.log").read_text()
+    # the setpoint stream inside each step: every companion answered each of the bridge's 9 substeps of every step
+    # it ran (logged with the next step, as they come after the step's step_done)
+    for aid in (1, 2, 3):
+        recs = [json.loads(line) for line in (run / "logs" / f"agent{aid}.jsonl").read_text().splitlines()]
+        subs = [r["substeps"] for r in recs if "substeps" in r]
+        # (the first record also counts the warm-up steps answered before the companion's first step record)
+        assert len(subs) >= s["steps"] - 1 and subs[0] % 9 == 0 and set(subs[1:]) <= {9}, subs
     assert proc.stderr.splitlines()[-1].startswith("end: "), proc.stderr[-500:]
     # counts within their definitional bounds
     assert 0 <= s["mean_detections_per_step"] <= 3 and 0 <= s["mean_interference_per_step"] <= 6
