@@ -46,7 +46,14 @@ GOAL_SIZE_M = (20.0, 20.0, 20.0)
 ORIGIN = (35.1456, 33.4105, 150.0)  # lat, lon (deg), alt (m) of the ENU mission frame
 #: what the airframe can do (the emulated autopilot's limits; the planner's bounds must stay within)
 AIRFRAME_V_MAX_M_S = 20.0
-AIRFRAME_A_MAX_M_S2 = 8.0
+AIRFRAME_A_MAX_M_S2 = 8.0  # the 3-D norm
+AIRFRAME_V_MAX_UP_M_S = 5.0  # climb and sink rates (the emulated vehicles': sim_bridge/vehicle.py VehicleConfig)
+AIRFRAME_V_MAX_DOWN_M_S = 3.0
+#: the envelope in every agent plan (docs/planner.md "The airframe's envelope"): side count of the inscribed
+#: polygons (8 or 16) and the acceleration prism's vertical half-height over a_max
+AIRFRAME_ENVELOPE_IN_PLANS = True
+AIRFRAME_ENVELOPE_SIDES = 16
+AIRFRAME_ENVELOPE_A_Z_SHARE = 0.25
 #: PX4 SITL port convention: instance k sends its API link to 14540 + k, its GCS link to 14550
 MAVLINK_API_PORT_BASE = 14540
 MAVLINK_GCS_PORT = 14550

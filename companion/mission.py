@@ -27,6 +27,7 @@ from pydantic import Field, field_validator, model_validator
 from companion import defaults as D
 from companion.core.geometry import Cuboid
 from companion.core.models import Discretisation, PointMassModel
+from companion.core.planning.envelope import Envelope, acceleration_map
 from companion.core.planning.p3 import Weights
 from companion.frames import GeodeticOrigin
 from companion.instances import ObstacleIn, WeightsIn
@@ -82,10 +83,29 @@ class PointMassIn(Strict):
 
 
 class AirframeIn(Strict):
-    """What the airframe can do (its autopilot's limits): the planner's bounds must stay within them."""
+    """What the airframe can do (its autopilot's limits; the emulated vehicles of SITL are built from them).
 
-    v_max_m_s: Annotated[float, Field(gt=0, le=100, allow_inf_nan=False)] = D.AIRFRAME_V_MAX_M_S
-    a_max_m_s2: Annotated[float, Field(gt=0, le=100, allow_inf_nan=False)] = D.AIRFRAME_A_MAX_M_S2
+    The planner's per-axis boxes (`agent_vehicle`, the paper's eqs. P3_10–P3_11) must stay within them
+    per axis; with `envelope_in_plans` every agent plan also meets them as norms (docs/planner.md,
+    "The airframe's envelope"): ‖v_xy‖ ≤ v_max_m_s, climb and sink rates, ‖a‖ ≤ a_max_m_s2."""
+
+    v_max_m_s: Annotated[float, Field(gt=0, le=100, allow_inf_nan=False)] = D.AIRFRAME_V_MAX_M_S  # horizontal, norm
+    a_max_m_s2: Annotated[float, Field(gt=0, le=100, allow_inf_nan=False)] = D.AIRFRAME_A_MAX_M_S2  # 3-D norm
+    v_max_up_m_s: Annotated[float, Field(gt=0, le=100, allow_inf_nan=False)] = D.AIRFRAME_V_MAX_UP_M_S  # climb rate
+    v_max_down_m_s: Annotated[float, Field(gt=0, le=100, allow_inf_nan=False)] = D.AIRFRAME_V_MAX_DOWN_M_S  # sink rate
+    #: the envelope as rows of every agent plan (P3, P2); false: the paper's per-axis boxes only
+    envelope_in_plans: bool = D.AIRFRAME_ENVELOPE_IN_PLANS
+    #: side count of the polygons inscribed in the speed disc and the acceleration ball
+    envelope_sides: Literal[8, 16] = D.AIRFRAME_ENVELOPE_SIDES
+    #: the acceleration prism's vertical half-height over a_max_m_s2 (its corners on the a_max sphere)
+    envelope_a_z_share: Annotated[float, Field(gt=0, lt=1, allow_inf_nan=False)] = D.AIRFRAME_ENVELOPE_A_Z_SHARE
+
+    def envelope(self) -> Envelope | None:
+        """The planner's view (`companion.core.planning.envelope`), None when `envelope_in_plans` is false."""
+        if not self.envelope_in_plans:
+            return None
+        return Envelope(self.v_max_m_s, self.v_max_up_m_s, self.v_max_down_m_s, self.a_max_m_s2,
+                        self.envelope_sides, self.envelope_a_z_share)
 
 
 class TargetIn(Strict):
@@ -248,7 +268,8 @@ class MissionIn(Strict):
                                p.backend, p.mip_gap, self.obstacle_cuboids(), p.qp_limit,
                                area_lo=(self.area.min[0], self.area.min[1], self.planning_floor_m()),
                                area_hi=tuple(self.area.max), min_separation_m=p.min_separation_m,
-                               obstacle_inflation_m=p.vehicle_radius_m + p.obstacle_margin_m)
+                               obstacle_inflation_m=p.vehicle_radius_m + p.obstacle_margin_m,
+                               envelope=self.airframe.envelope())
 
     def safety_limits(self) -> SafetyLimits:
         s = self.safety
@@ -275,6 +296,19 @@ def mission_limit_errors(m: MissionIn) -> list[str]:
     if av.u_max_n / av.mass_kg > af.a_max_m_s2 + 1e-9:
         out.append(f"agent_vehicle.u_max_n: {av.u_max_n} N on {av.mass_kg} kg is {av.u_max_n / av.mass_kg:.2f} m/s², "
                    f"more than the airframe's airframe.a_max_m_s2 {af.a_max_m_s2} m/s²")
+    env = af.envelope()
+    if env is not None:
+        # the rows hold with u = 0 from any velocity the airframe flies (the drag alone brakes,
+        # companion/core/planning/envelope.py) only if that drag's deceleration fits the acceleration prism
+        _, beta = acceleration_map(m.agent_model())
+        for key, v, lim in (("airframe.v_max_m_s", af.v_max_m_s, env.a_max_h),
+                            ("airframe.v_max_up_m_s", af.v_max_up_m_s, env.a_max_z),
+                            ("airframe.v_max_down_m_s", af.v_max_down_m_s, env.a_max_z)):
+            if -beta * v > lim + 1e-9:
+                out.append(f"{key}: the drag at {v} m/s decelerates at {-beta * v:.2f} m/s², more than the plans' "
+                           f"acceleration bound {lim:.2f} m/s² from airframe.a_max_m_s2 {af.a_max_m_s2} m/s² "
+                           f"(airframe.envelope_a_z_share {af.envelope_a_z_share}, envelope_sides "
+                           f"{af.envelope_sides}): a plan from that speed may not exist")
     extent = [h - l for l, h in zip(a.min, a.max)]
     if 2 * s.fence_margin_m >= min(extent):
         out.append(f"safety.fence_margin_m: {s.fence_margin_m} m leaves no room in the area (smallest side "

@@ -25,6 +25,7 @@ from companion.core.estimation.particle_filter import (Covered, FilterResult, Ga
 from companion.core.estimation.prediction import predict_trajectory
 from companion.core.geometry import Cuboid
 from companion.core.models import PointMassModel
+from companion.core.planning.envelope import DEFAULT_ENVELOPE, Envelope
 from companion.core.planning.p1 import P1Problem, solve_p1
 from companion.core.planning.p3 import P3Problem, Weights, solve_p3
 from companion.core.planning.result import PlanResult
@@ -76,6 +77,7 @@ class PlannerSettings:
     area_hi: Sequence[float] | None = None
     min_separation_m: float = 5.0  # `[planner] min_separation_m`
     obstacle_inflation_m: float = 1.5  # `[planner] vehicle_radius_m + obstacle_margin_m`
+    envelope: Envelope | None = DEFAULT_ENVELOPE  # `[airframe]` in every plan (`MissionIn.planner_settings`)
 
 
 def floor_cov(cov: Array) -> tuple[Array, bool]:
@@ -261,7 +263,7 @@ def plan(
         obstacles=ps.obstacles, interference_polytope=ps.interference_polytope,
         area_lo=None if ps.area_lo is None else np.asarray(ps.area_lo, float),
         area_hi=None if ps.area_hi is None else np.asarray(ps.area_hi, float),
-        min_separation_m=ps.min_separation_m, obstacle_inflation_m=ps.obstacle_inflation_m,
+        min_separation_m=ps.min_separation_m, obstacle_inflation_m=ps.obstacle_inflation_m, envelope=ps.envelope,
     )
     return solve_p3(problem, backend=ps.backend, time_limit=time_limit, mip_gap=ps.mip_gap, warm_start=warm_start,
                     qp_limit=ps.qp_limit or None)

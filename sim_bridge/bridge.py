@@ -91,7 +91,8 @@ def build_vehicles(sc: ScenarioIn, origin: GeodeticOrigin, signing_time_s: float
         home = np.array([start[0], start[1], 0.0]) if agent.airborne else start
         fence = fence_to_local(sc.area.min, sc.area.max, home, sc.bridge.geofence_action)
         cfg = VehicleConfig(Flavour(agent.flavour), tau_s=vc.tau_s, a_max_m_s2=af.a_max_m_s2,
-                            v_max_h_m_s=af.v_max_m_s, offboard_loss_s=vc.offboard_loss_s,
+                            v_max_h_m_s=af.v_max_m_s, v_max_up_m_s=af.v_max_up_m_s,
+                            v_max_down_m_s=af.v_max_down_m_s, offboard_loss_s=vc.offboard_loss_s,
                             guided_timeout_s=vc.guided_timeout_s, link_loss_s=vc.link_loss_s,
                             link_loss_action=vc.link_loss_action, battery_endurance_s=vc.battery_endurance_s,
                             geofence=fence)

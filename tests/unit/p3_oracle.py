@@ -3,7 +3,8 @@
 Enumerates every combination of per-step discrete choices (detection in/out;
 per peer: inside-and-penalised or outside through face l; per peer and step,
 hard separation: outside the keep-out polytope of inradius d_min through face l;
-per obstacle, inflated, and segment: both ends outside through face l), solves
+per obstacle, inflated, and segment: both ends outside through face l), with the airframe's
+envelope rebuilt from its limits (every polygon face one-sided), solves
 the convex QP of each with Clarabel on the condensed problem (controls only, with the
 tie-break ε‖U‖² of the objective),
 with the area box as rows, and returns the best objective. Geometry is rebuilt
@@ -67,6 +68,30 @@ def brute_force_objective(problem: P3Problem) -> float | None:
         for r in range(3):
             base_rows += [G[k, 3 + r], -G[k, 3 + r]]
             base_ub += [problem.v_max - zero[k, 3 + r], problem.v_max + zero[k, 3 + r]]
+    env = problem.envelope
+    if env is not None:  # the airframe's envelope, rebuilt from its limits: every face of each polygon one-sided
+        m = problem.model
+        drag = -np.log1p(-m.eta) / m.dt if m.discretisation == "zoh" else m.eta / m.dt
+        th = 2 * np.pi * np.arange(env.sides) / env.sides
+        ring = np.column_stack([np.cos(th), np.sin(th), np.zeros(env.sides)])
+        cos_n = np.cos(np.pi / env.sides)
+        h = env.a_z_share * env.a_max
+        a_face = np.sqrt(env.a_max**2 - h**2) * cos_n  # prism corners on the a_max sphere
+        ez = np.array([0.0, 0.0, 1.0])
+        for k in range(T):
+            vk, Vk = zero[k, 3:6], G[k, 3:6]
+            for nrm in ring:
+                base_rows.append(nrm @ Vk); base_ub.append(env.v_max_h * cos_n - nrm @ vk)
+            base_rows += [ez @ Vk, -ez @ Vk]; base_ub += [env.v_max_up - vk[2], env.v_max_down + vk[2]]
+            # a_k = u_k / m − drag v_k, v_0 the start velocity
+            Ak = np.zeros((3, n)); Ak[:, 3 * k:3 * k + 3] = np.eye(3) / m.mass
+            if k == 0:
+                ak = -drag * np.asarray(problem.agent_state, float)[3:6]
+            else:
+                Ak, ak = Ak - drag * G[k - 1, 3:6], -drag * zero[k - 1, 3:6]
+            for nrm in ring:
+                base_rows.append(nrm @ Ak); base_ub.append(a_face - nrm @ ak)
+            base_rows += [ez @ Ak, -ez @ Ak]; base_ub += [h - ak[2], h + ak[2]]
     Pk = lambda k: (zero[k, 0:3], G[k, 0:3])  # noqa: E731
     choices = []  # one entry per discrete decision: list of (cost, rows, ubs)
     for tau in range(T - 1):

@@ -215,23 +215,29 @@ def test_shifted_controls() -> None:
 
 def test_partitioned_children_keep_the_optimum_and_cut_nodes(monkeypatch: pytest.MonkeyPatch) -> None:
     """Children that partition the options' regions (bnb.PARTITION) and are solved when made (bnb.EAGER)
-    return the same optimum as overlapping, lazily bounded children, in no more nodes over a round."""
+    return the same optimum as overlapping, lazily bounded children, in no more nodes over each round and
+    fewer over the four (with the airframe's envelope the rounds are small: 113/113, 40/40, 71/64, 50/50
+    nodes plain/split on seeds 11–14; 9089/2880, 97/74, 303/116, 1469/864 without it)."""
     from companion.core.planning.backends import bnb
 
-    rounds = _round(11, 9, 5, "clustered", 0, 1.0)
-    plain, split = [], []
-    for problem, _ in rounds:
-        dq = p3_disjunctive(problem)
-        with monkeypatch.context() as m:
-            m.setattr(bnb, "PARTITION", False)
-            m.setattr(bnb, "EAGER", False)
-            plain.append(bnb.branch_and_bound(dq))
-        split.append(bnb.branch_and_bound(dq))
-    for a, b in zip(plain, split):
-        assert a.status == b.status
-        if a.status == "optimal":
-            assert _rel(a.objective, b.objective) < 1e-9
-    assert sum(r.nodes for r in split) < sum(r.nodes for r in plain)
+    total_plain = total_split = 0
+    for seed in (11, 12, 13, 14):
+        plain, split = [], []
+        for problem, _ in _round(seed, 9, 5, "clustered", 0, 1.0):
+            dq = p3_disjunctive(problem)
+            with monkeypatch.context() as m:
+                m.setattr(bnb, "PARTITION", False)
+                m.setattr(bnb, "EAGER", False)
+                plain.append(bnb.branch_and_bound(dq))
+            split.append(bnb.branch_and_bound(dq))
+        for a, b in zip(plain, split):
+            assert a.status == b.status
+            if a.status == "optimal":
+                assert _rel(a.objective, b.objective) < 1e-9
+        assert sum(r.nodes for r in split) <= sum(r.nodes for r in plain), seed
+        total_plain += sum(r.nodes for r in plain)
+        total_split += sum(r.nodes for r in split)
+    assert total_split < total_plain
 
 
 def test_a_budgeted_search_without_a_hint_dives_to_a_plan() -> None:

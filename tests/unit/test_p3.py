@@ -268,8 +268,9 @@ def test_segments_match_brute_force_and_clear_the_inflated_box(seed):
 
 
 def test_a_thin_wall_is_not_jumped_through():
-    """Steps 12 m apart pass a 2 m wall with every step outside it; the segments must not."""
-    s0 = np.array([0.0, 0.0, 30.0, 12.0, 0.0, 0.0])
+    """Steps 12 m apart pass a 2 m wall with every step outside it; the segments must not. The start is
+    far enough from the wall for the airframe's envelope (a_max 8 m/s²) to stop short of it."""
+    s0 = np.array([-20.0, 0.0, 30.0, 12.0, 0.0, 0.0])
     target = np.array([[12.0 * (k + 1) + 10, 0.0, 30.0] for k in range(5)])
     wall = Cuboid((17.0, -40.0, 0.0), (19.0, 40.0, 90.0))
     plain = dict(min_separation_m=0.0, obstacle_inflation_m=0.0)

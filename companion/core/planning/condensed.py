@@ -16,6 +16,7 @@ from numpy.typing import NDArray
 
 from companion.core.models import PointMassModel
 from companion.core.planning.disjunctive import Disjunction, Option
+from companion.core.planning.envelope import Envelope, acceleration_map
 
 Array = NDArray[np.float64]
 Halfspaces = tuple[Array, Array]
@@ -47,6 +48,31 @@ def speed_rows(c: Array, V: Array, v_max: float) -> tuple[Array, Array, Array]:
     cc = c.reshape(-1)
     keep = np.any(A0 != 0.0, axis=1)
     return np.ascontiguousarray(A0[keep]), (-v_max - cc)[keep], (v_max - cc)[keep]
+
+
+def envelope_rows(model: PointMassModel, v0: Array, c: Array, V: Array,
+                  envelope: Envelope) -> tuple[Array, Array, Array]:
+    """The airframe's envelope (`envelope`) on every step as lo ≤ A U ≤ hi: the speed polygon and the
+    climb/sink row on v_{k+1} = c_k + V_k U, the acceleration prism on a_k = α u_k + β v_k (v_0 the
+    start velocity, `envelope.acceleration_map`). Per step: sides/2 + 1 velocity rows, then as many
+    acceleration rows."""
+    T, n = V.shape[0], V.shape[-1]
+    Nv, vlo, vhi = envelope.velocity_rows()
+    Na, alo, ahi = envelope.acceleration_rows()
+    alpha, beta = acceleration_map(model)
+    rows, lo, hi = [], [], []
+    for k in range(T):
+        rows.append(Nv @ V[k]); cv = Nv @ c[k]
+        lo.append(vlo - cv); hi.append(vhi - cv)
+        E = np.zeros((3, n))
+        E[:, 3 * k:3 * k + 3] = np.eye(3)
+        if k == 0:
+            Ak, ak = alpha * E, beta * np.asarray(v0, float)
+        else:
+            Ak, ak = alpha * E + beta * V[k - 1], beta * c[k - 1]
+        rows.append(Na @ Ak); ca = Na @ ak
+        lo.append(alo - ca); hi.append(ahi - ca)
+    return np.ascontiguousarray(np.vstack(rows)), np.concatenate(lo), np.concatenate(hi)
 
 
 def box_ranges(N: Array, p_lo: Array, p_hi: Array) -> tuple[Array, Array]:

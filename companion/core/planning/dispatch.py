@@ -2,7 +2,7 @@
 
 A problem supplies its two generic forms and its own checks (`Problem`); a backend solves one
 form (`backends`); this module joins them and never trusts a solver's status alone: the plan is
-re-simulated from the controls, checked against the dynamics and bounds (`verify`) and against
+re-simulated from the controls, checked against the dynamics, bounds and airframe envelope (`verify`) and against
 the problem's own constraints and claims. A failed check is status "error", never a plan.
 """
 from __future__ import annotations
@@ -131,6 +131,9 @@ def _solve_once(problem: Problem, backend: str, time_limit: float | None, mip_ga
         status, objective, gap, message = mout.status, mout.objective, mout.gap, mout.message
     problems = verify.check_trajectory(m.Phi, m.Gamma, s0, positions, velocities, controls, problem.v_max,
                                        problem.u_max)
+    envelope = getattr(problem, "envelope", None)  # the agents' (P3); the target's P1 has none
+    if envelope is not None:
+        problems += verify.check_envelope(m, s0, velocities, controls, envelope)
     problems += problem.check(positions, controls, claims, objective)
     elapsed = time.perf_counter() - t0
     if problems:

@@ -4,7 +4,7 @@ The objective is the sum over agents j of the P3 objective (eq. mi):
 
     Σ_j [ −w1 Σ_{τ=0}^{T−2} b̃^j_τ + w2 Σ_{τ=0}^{T−2} Σ_{i≠j} κ̃^j_{τ,i} + w3 ‖p^j_{t+T} − G‖² ]
 
-with every agent's dynamics, bounds and obstacles, detection per agent, and
+with every agent's dynamics, bounds, the airframe's envelope (as P3's) and obstacles, detection per agent, and
 interference per pair with both positions as variables. As in the paper the
 interference condition of eq. P2_6 is penalised (as in P3), not forbidden.
 
@@ -29,6 +29,7 @@ from companion.core.models import PointMassModel
 from companion.core.planning import verify
 from companion.core.planning.backends import backend_form, get_backend
 from companion.core.planning.disjunctions import DEFAULT_MARGIN_M, Affine3, penalise_inside, reward_inside
+from companion.core.planning.envelope import DEFAULT_ENVELOPE, Envelope
 from companion.core.planning.miqp import MIQP, MIQPBuilder
 from companion.core.planning.p3 import P3Problem, Weights, _check_array, count_events
 from companion.core.planning.trajectory import InfeasibleBounds, TrajectoryVars, add_trajectory
@@ -37,6 +38,8 @@ from companion.core.planning.result import PlanResult
 Array = NDArray[np.float64]
 
 P2_BACKEND = "scip"  # P2 is the paper's centralized comparison (Table 1), built as an MIQP only
+#: the MIQP backends' row tolerance as `joint_objective` reads a plan (m; far below the margin ε = 1 mm)
+FEAS_TOL = 1e-6
 
 
 @dataclass(frozen=True)
@@ -55,6 +58,8 @@ class P2Problem:
     obstacles: Sequence[Cuboid] = ()
     margin: float = DEFAULT_MARGIN_M
     interference_polytope: str = "inscribed"
+    #: the airframe's envelope on every agent's every step (as P3's); None: the paper's boxes only
+    envelope: Envelope | None = DEFAULT_ENVELOPE
 
     def __post_init__(self) -> None:
         # Reuse P3's checks on agent 1's view; then the team array itself.
@@ -76,7 +81,7 @@ class P2Problem:
             weights=self.weights, agent_state=np.asarray(self.agent_states, float)[k], goal=self.goal,
             target_prediction=self.target_prediction, peer_plans=peer_plans or {}, obstacles=self.obstacles,
             margin=self.margin, interference_polytope=self.interference_polytope, min_separation_m=0.0,
-            obstacle_inflation_m=0.0, obstacle_segments=False, tie_break=0.0,
+            obstacle_inflation_m=0.0, obstacle_segments=False, tie_break=0.0, envelope=self.envelope,
         )
 
 
@@ -114,7 +119,8 @@ def build_p2(problem: P2Problem) -> tuple[MIQP, P2Layout]:
     D, C = ref.detection_polytope()
     K, KC = ref.keepout_polytope()
     trajs = tuple(
-        add_trajectory(b, f"s{k + 1}", problem.model, states[k], T, problem.v_max, problem.u_max) for k in range(N)
+        add_trajectory(b, f"s{k + 1}", problem.model, states[k], T, problem.v_max, problem.u_max, problem.envelope)
+        for k in range(N)
     )
     detection: dict[tuple[int, int], int] = {}
     interference: dict[tuple[int, int, int], int] = {}
@@ -151,6 +157,8 @@ def joint_objective(problem: P2Problem, positions: Sequence[Array]) -> float:
     Detection counts when the target is inside D by the margin ε, interference
     whenever no face separates by ε: exactly the binaries the MIQP would pick
     for these continuous values, so P2's optimum is never above this value.
+    Both up to `FEAS_TOL` (m): a solver's row meets ε to its feasibility tolerance, and a plan
+    on a face (the envelope's rows bind often) is read as the solver read it.
     """
     ref = problem.agent_problem(0)
     D, C = ref.detection_polytope()
@@ -159,11 +167,11 @@ def joint_objective(problem: P2Problem, positions: Sequence[Array]) -> float:
     total = 0.0
     for k, p in enumerate(positions):
         for tau in range(T - 1):
-            if w.w1 > 0 and max_violation(D, C, problem.target_prediction[tau], p[tau]) <= -eps:
+            if w.w1 > 0 and max_violation(D, C, problem.target_prediction[tau], p[tau]) <= -eps + FEAS_TOL:
                 total -= w.w1
             if w.w2 > 0:
                 for i, q in enumerate(positions):
-                    if i != k and max_violation(K, KC, q[tau], p[tau]) < eps:
+                    if i != k and max_violation(K, KC, q[tau], p[tau]) < eps - FEAS_TOL:
                         total += w.w2
         total += w.w3 * float(np.sum((p[T - 1] - problem.goal) ** 2))
     return total
@@ -204,6 +212,8 @@ def solve_p2(
         m = problem.model
         own = verify.check_trajectory(m.Phi, m.Gamma, np.asarray(problem.agent_states, float)[k], pos, vel, ctl,
                                       problem.v_max, problem.u_max)
+        if problem.envelope is not None:
+            own += verify.check_envelope(m, np.asarray(problem.agent_states, float)[k], vel, ctl, problem.envelope)
         own += verify.check_outside([o.halfspaces() for o in problem.obstacles], pos, problem.margin)
         for tau in range(problem.horizon - 1):
             idx = layout.detection.get((k, tau))

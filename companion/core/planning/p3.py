@@ -5,7 +5,8 @@
 subject to the agent dynamics, detection of the predicted target x̂ through the
 12 faces of the dodecahedron D around the agent, interference with every peer's
 (latest or predicted) plan, obstacle avoidance at every step, and elementwise
-speed and input bounds. On top of the paper, hard constraints a real vehicle needs (`hard`): area
+speed and input bounds. On top of the paper, the airframe's envelope (`envelope`: horizontal and
+vertical speed, the acceleration's norm, on every step) and hard constraints a real vehicle needs (`hard`): area
 box, altitude floor and ceiling, d_min from every peer's plan, obstacles (inflated) cleared along
 every segment; when they leave no plan, the dispatcher returns the recovery plan.
 
@@ -40,10 +41,11 @@ from companion.core.geometry import Cuboid, circumscribing_dodecahedron_halfspac
 from companion.core.models import PointMassModel
 from companion.core.planning import hard, verify
 from companion.core.planning.backends import DEFAULT_BACKEND
-from companion.core.planning.condensed import box_ranges, position_maps, speed_rows
+from companion.core.planning.condensed import box_ranges, envelope_rows, position_maps, speed_rows
 from companion.core.planning.dispatch import solve
 from companion.core.planning.disjunctions import DEFAULT_MARGIN_M, reachable_position_box
 from companion.core.planning.disjunctive import ClaimKey, Disjunction, DisjunctiveQP, Option, slack_form
+from companion.core.planning.envelope import DEFAULT_ENVELOPE, Envelope
 from companion.core.planning.hard import (
     DEFAULT_MIN_SEPARATION_M, DEFAULT_OBSTACLE_INFLATION_M, HardSet, check_hard_fields as _check_hard_fields, hard_set,
 )
@@ -102,6 +104,8 @@ class P3Problem:
     relax_m: float = 0.0
     #: ε of the tie-break ε‖U‖² (per N²; 0: the paper's objective, with its tied optima)
     tie_break: float = 0.0
+    #: the airframe's speed and acceleration limits on every planned step (`envelope`); None: the paper's boxes only
+    envelope: Envelope | None = DEFAULT_ENVELOPE
 
     def __post_init__(self) -> None:
         _check_hard_fields(self)
@@ -209,7 +213,8 @@ def build_p3(problem: P3Problem) -> tuple[MIQP, P3Layout]:
     b = MIQPBuilder()
     T = problem.horizon
     w = problem.weights
-    traj = add_trajectory(b, "s", problem.model, problem.agent_state, T, problem.v_max, problem.u_max)
+    traj = add_trajectory(b, "s", problem.model, problem.agent_state, T, problem.v_max, problem.u_max,
+                          problem.envelope)
     D, C = problem.detection_polytope()
     K, KC = problem.keepout_polytope()
     detection: dict[int, int] = {}
@@ -271,6 +276,9 @@ def p3_disjunctive(problem: P3Problem, prune: bool = True) -> DisjunctiveQP:
     if problem.tie_break > 0:
         H = H + 2.0 * problem.tie_break * np.eye(n)
     A0, lo0, hi0 = speed_rows(c, V, problem.v_max)
+    if problem.envelope is not None:  # before the hard rows: the recovery form loosens the last `hard_rows` only
+        E = envelope_rows(m, s0[3:6], c, V, problem.envelope)
+        A0, lo0, hi0 = np.vstack([A0, E[0]]), np.concatenate([lo0, E[1]]), np.concatenate([hi0, E[2]])
     empty = (np.zeros((0, n)), np.zeros(0))
     disj: list[Disjunction] = []
     D, C = problem.detection_polytope()

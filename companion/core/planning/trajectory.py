@@ -1,4 +1,5 @@
-"""Decision variables of one vehicle over the horizon with its dynamics (eqs. P1_1, P3_1, P3_9–P3_11)."""
+"""Decision variables of one vehicle over the horizon with its dynamics (eqs. P1_1, P3_1, P3_9–P3_11) and,
+for an agent, the airframe's envelope (`envelope`)."""
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -8,6 +9,7 @@ from numpy.typing import NDArray
 
 from companion.core.models import PointMassModel
 from companion.core.planning.disjunctions import Affine3, reachable_position_box
+from companion.core.planning.envelope import Envelope, acceleration_map
 from companion.core.planning.miqp import MIQPBuilder
 
 Array = NDArray[np.float64]
@@ -33,9 +35,11 @@ class TrajectoryVars:
 
 
 def add_trajectory(
-    b: MIQPBuilder, name: str, model: PointMassModel, s0: Array, horizon: int, v_max: float, u_max: float
+    b: MIQPBuilder, name: str, model: PointMassModel, s0: Array, horizon: int, v_max: float, u_max: float,
+    envelope: Envelope | None = None,
 ) -> TrajectoryVars:
-    """States and controls with s_{k+1} = Φ s_k + Γ v_k, |ṡ| ≤ v_max, |v| ≤ u_max (elementwise).
+    """States and controls with s_{k+1} = Φ s_k + Γ v_k, |ṡ| ≤ v_max, |v| ≤ u_max (elementwise), and the
+    airframe's `envelope` (the rows of `condensed.envelope_rows`, on the state and control variables).
 
     Positions get the reachable box as bounds: implied by the dynamics, but it
     is what gives every big-M row its tight M.
@@ -70,4 +74,29 @@ def add_trajectory(
                     idx.append(controls[k, c])
                     coef.append(-Gamma[r, c])
             b.add_eq(np.array(idx), np.array(coef), rhs)
+    if envelope is not None:
+        _add_envelope(b, model, s0, states, controls, envelope)
     return TrajectoryVars(states, controls)
+
+
+def _add_envelope(b: MIQPBuilder, model: PointMassModel, s0: Array, states: Index, controls: Index,
+                  envelope: Envelope) -> None:
+    """lo ≤ N v_{k+1} ≤ hi and lo ≤ N a_k ≤ hi with a_k = α u_k + β v_k (v_0 = s0[3:6]) as ≤ rows."""
+    Nv, vlo, vhi = envelope.velocity_rows()
+    Na, alo, ahi = envelope.acceleration_rows()
+    alpha, beta = acceleration_map(model)
+
+    def two_sided(idx: Index, coef: Array, const: float, lo: float, hi: float) -> None:
+        keep = coef != 0.0
+        b.add_le(idx[keep], coef[keep], hi - const)
+        b.add_le(idx[keep], -coef[keep], const - lo)
+
+    for k in range(states.shape[0]):
+        for N, lo, hi in zip(Nv, vlo, vhi):
+            two_sided(states[k, 3:6], N, 0.0, lo, hi)
+        for N, lo, hi in zip(Na, alo, ahi):
+            if k == 0:
+                two_sided(controls[0], alpha * N, beta * float(N @ s0[3:6]), lo, hi)
+            else:
+                two_sided(np.concatenate([controls[k], states[k - 1, 3:6]]), np.concatenate([alpha * N, beta * N]),
+                          0.0, lo, hi)

@@ -9,11 +9,16 @@ problems, empty when the plan passes.
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
+from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import NDArray
 
 from companion.core.geometry import max_violation
+
+if TYPE_CHECKING:
+    from companion.core.models import PointMassModel
+    from companion.core.planning.envelope import Envelope
 
 Array = NDArray[np.float64]
 Halfspaces = tuple[Array, Array]
@@ -46,6 +51,44 @@ def check_trajectory(Phi: Array, Gamma: Array, s0: Array, positions: Array, velo
         problems.append(f"speed {np.abs(velocities).max():.6g} exceeds v_max {v_max}")
     if np.abs(controls).max() > u_max + ABS_TOL:
         problems.append(f"input {np.abs(controls).max():.6g} exceeds u_max {u_max}")
+    return problems
+
+
+#: samples per step of the continuous ("zoh") profile that `check_envelope` checks
+ENVELOPE_SAMPLES = 5
+
+
+def check_envelope(model: PointMassModel, s0: Array, velocities: Array, controls: Array,
+                   envelope: Envelope) -> list[str]:
+    """The airframe's envelope as norms, not as the planner's rows (docs/planner.md "The airframe's envelope"):
+    ‖v_xy‖ ≤ v_max_h, −v_max_down ≤ v_z ≤ v_max_up and ‖a‖ ≤ a_max. "zoh": the continuous velocity and
+    acceleration of each step (u held) at `ENVELOPE_SAMPLES` instants from its start to its end; "euler":
+    the planned velocities and the mean acceleration (v_{k+1} − v_k)/Δt of each step. The start velocity
+    s0[3:6] is the vehicle's and is not checked; the acceleration out of it is."""
+    v = np.asarray(velocities, float)
+    u = np.asarray(controls, float)
+    v_start = np.vstack([np.asarray(s0, float)[None, 3:6], v[:-1]])
+    if model.discretisation == "zoh":
+        s = np.linspace(0.0, model.dt, ENVELOPE_SAMPLES)
+        T = v.shape[0]
+        x = np.zeros((T * s.size, 6))
+        x[:, 3:6] = np.repeat(v_start, s.size, axis=0)
+        _, vel, acc = model.within_step(x, np.repeat(u, s.size, axis=0), np.tile(s, T))
+        # speed along steps 1..T−1 and at every planned velocity; not along step 0, which starts from the
+        # vehicle's velocity (any, the plan's to bring within the envelope by v_1)
+        vel = np.vstack([vel.reshape(T, s.size, 3)[1:].reshape(-1, 3), v])
+    else:
+        vel, acc = v, np.diff(np.vstack([v_start[:1], v]), axis=0) / model.dt
+    problems: list[str] = []
+    h = float(np.linalg.norm(vel[:, 0:2], axis=1).max())
+    if h > envelope.v_max_h + ABS_TOL:
+        problems.append(f"horizontal speed {h:.6g} exceeds the airframe's {envelope.v_max_h}")
+    if vel[:, 2].max() > envelope.v_max_up + ABS_TOL or vel[:, 2].min() < -envelope.v_max_down - ABS_TOL:
+        problems.append(f"vertical speed {vel[:, 2].min():.6g}..{vel[:, 2].max():.6g} beyond the airframe's "
+                        f"-{envelope.v_max_down}..{envelope.v_max_up}")
+    a = float(np.linalg.norm(acc, axis=1).max())
+    if a > envelope.a_max + ABS_TOL:
+        problems.append(f"acceleration {a:.6g} exceeds the airframe's {envelope.a_max}")
     return problems
 
 
