@@ -31,23 +31,24 @@ HERE = Path(__file__).resolve().parent
 SCENARIO = HERE / "data" / "short_scenario.toml"
 STEPS, AGENTS, FAILSAFE_K = 10, 3, 5
 
-# Measured spread of the short scenario over seeds 1-20 on 2026-12-18 (AMD EPYC 2-core VM,
+# Measured spread of the short scenario over seeds 1-20 on 2026-12-24 (AMD EPYC 2-core VM, load 4-5,
 # `python -m tests.test_experiment_e2e`, which prints these numbers), with the agents' exact ("zoh") point-mass
-# model, the default (`planner.agent_model`, docs/tracker.md); the paper's Euler step gave 1.2-2.2 detections and
-# 3.2-4.0 interference per step (sd 0.29 and 0.10-0.22) on the same seeds:
-#   detections/step       min 1.40  max 1.70  mean 1.53  sd 0.10
-#   interference/step     min 1.40  max 4.20  mean 2.64  sd 0.76  (ordered pairs; 6 is the maximum)
+# model (`planner.agent_model`, docs/tracker.md) and the airframe's envelope in every plan (`airframe.envelope_in_plans`,
+# docs/planner.md); without the envelope the same seeds gave 1.30-1.60 detections (mean 1.49, sd 0.09) and
+# 2.00-4.00 interference per step (mean 3.13, sd 0.60): the envelope leaves detections and crowds the agents:
+#   detections/step       min 1.30  max 1.70  mean 1.51  sd 0.09
+#   interference/step     min 3.60  max 4.20  mean 3.98  sd 0.21  (ordered pairs; 6 is the maximum)
 #   first detection step  0 on every seed (agent 3 starts 15.8 m from the target, inside R)
 #   target landed step    4 on every seed (fail-safe after K = 5 jammed steps: >= 4 by definition)
 #   steps with detection  7-8 of 10
 # The test takes the mean over SEEDS (4 seeds); each bound is the measured per-seed range widened by
-# about 3 sd / sqrt(4) of a 4-seed mean (0.15 and 1.15), so a spread like the measured one on another CPU or
+# about 3 sd / sqrt(4) of a 4-seed mean (0.15 and 0.32), so a spread like the measured one on another CPU or
 # another solver passes, while a regression that halves detections, or lets the agents sit in each other's range
 # (6 pairs per step), fails. Measured on one CPU type only: widen with data from another, never by trial and error.
 SEEDS = (11, 12, 13, 14)
 SPREAD = {
-    "mean_detections_per_step": (1.40 - 0.15, 1.70 + 0.15),
-    "mean_interference_per_step": (1.40 - 1.15, 4.20 + 1.15),
+    "mean_detections_per_step": (1.30 - 0.15, 1.70 + 0.15),
+    "mean_interference_per_step": (3.60 - 0.32, 4.20 + 0.32),
 }
 
 
