@@ -49,7 +49,8 @@ USABLE = ("optimal", "time_limit", "recovery")
 ProgressFn = Callable[[int, int], None]
 
 #: ScenarioIn tables that are the companions' mission tables (the rest is simulation: agents, seed, duration)
-_MISSION_TABLES = ("mission", "dt_s", "area", "agent_vehicle", "target", "radar", "planner", "estimation", "obstacles")
+#: what the companions' mission holds of a scenario, but the SITL warm-up (`start_s`) and the geodetic origin
+_MISSION_TABLES = tuple(sorted(set(MissionIn.model_fields) - {"origin", "start_s"}))
 
 
 def mission_of(sc: ScenarioIn) -> MissionIn:
