@@ -28,6 +28,7 @@ import numpy as np
 
 from companion.autopilot import AutopilotLink
 from companion.core.models import PointMassModel
+from companion.core.planning.envelope import Envelope
 from companion.engage import Ack, EngageMachine, Phase, Telemetry
 from companion.mission import TrackerIn
 from companion.safety import Mode
@@ -50,7 +51,7 @@ class Flight:
         self._last_sent: float | None = None
         self._tasks: set[asyncio.Task[Any]] = set()
         self.track = FlightTracker(tracker if tracker is not None else TrackerIn(enabled=False), dt_s, lockstep,
-                                   machine.safety.limits, event, machine.ps.model)
+                                   machine.safety.limits, event, machine.ps.model, machine.ps.envelope)
 
     def set_exchange(self, period_s: float | None) -> None:
         """Lock-step: the bridge's setpoint period inside a step (`SimClock.setpoint_period_s`; None: none)."""
@@ -176,8 +177,9 @@ class FlightTracker:
     LOCKSTEP_BUDGET_S = 1.0
 
     def __init__(self, cfg: TrackerIn, dt_s: float, lockstep: bool, safety_limits: Any, event: EventFn,
-                 agent_model: PointMassModel | None = None) -> None:
+                 agent_model: PointMassModel | None = None, envelope: Envelope | None = None) -> None:
         self.cfg, self.dt_s, self.lockstep, self.event = cfg, dt_s, lockstep, event
+        self.envelope = envelope  # the airframe's limits the plans are made within: the loop model's speeds
         self.agent_model = agent_model  # the plans' model: its continuous motion is the reference
         self.safety_limits = safety_limits
         self.tracker: PlanTracker | None = None
@@ -238,7 +240,11 @@ class FlightTracker:
                           stateless=True)
         budget = max(self.cfg.budget_s, self.LOCKSTEP_BUDGET_S) if self.lockstep else self.cfg.budget_s
         w0 = time.monotonic()
-        self.tracker = PlanTracker(TrackerConfig(model=LoopModel(tau_s=tau, a_max_m_s2=a_max),
+        env = self.envelope
+        loop = LoopModel(tau_s=tau, a_max_m_s2=a_max) if env is None else \
+            LoopModel(tau_s=tau, a_max_m_s2=a_max, v_max_h_m_s=env.v_max_h, v_max_up_m_s=env.v_max_up,
+                      v_max_down_m_s=env.v_max_down, a_vertical_share=env.a_z_share, sides=env.sides)
+        self.tracker = PlanTracker(TrackerConfig(model=loop,
                                                  budget_s=budget, weights=weights,
                                                  agent_model=self.agent_model, **stages),  # type: ignore[arg-type]
                                    TrackerLimits.from_safety(self.safety_limits))

@@ -7,8 +7,8 @@ h with u held, exactly: v⁺ = u + (v − u)e, p⁺ = p + h u + τ(1 − e)(v �
 
 QP over the N commands u_0..u_{N−1} (3 each) and one slack s ≥ 0:
     min Σ_i w_i‖p_{i+1} − r_i‖² + w_v‖v_{i+1} − ṙ_i‖² + w_du‖u_i − u_{i−1}‖² + ρ(s + s²)
-    s.t. the acceleration (v_{i+1} − v_i)/h inside the limit (horizontal octagon, vertical box),
-         u inside the speed limits (horizontal octagon, vertical box, the supervisor's per-axis v_max),
+    s.t. the acceleration (v_{i+1} − v_i)/h inside the limit (horizontal polygon, vertical box),
+         u inside the speed limits (horizontal polygon, vertical box, the supervisor's per-axis v_max),
          lo − s ≤ p_{i+1} ≤ hi + s  (geofence with margin, floor, one face of each near keep-out box).
 The states are eliminated (condensed), so the QP is dense and small; its matrices depend on the
 parameters (x_0, references, stage weights, u_{−1}) and its bounds change per solve: compiled
@@ -26,7 +26,6 @@ import numpy as np
 from numpy.typing import NDArray
 
 Array = NDArray[np.float64]
-_C8 = math.cos(math.pi / 8)  # an octagon inscribed in a circle of radius R has its faces at R cos(π/8)
 
 
 @dataclass(frozen=True)
@@ -38,8 +37,22 @@ class LoopModel:
     v_max_h_m_s: float = 20.0
     v_max_up_m_s: float = 5.0
     v_max_down_m_s: float = 3.0
-    #: share of a_max the vertical axis may use; the horizontal octagon gets the rest of the norm
+    #: share of a_max the vertical axis may use; the horizontal polygon gets the rest of the norm
     a_vertical_share: float = 0.3
+    #: sides of the regular polygons inscribed in the horizontal speed and acceleration discs (a multiple of 4:
+    #: faces on the x and y axes); the planner's envelope uses the same (`[airframe] envelope_sides`), so a
+    #: planned speed is one the tracker may command
+    sides: int = 16
+
+    @property
+    def inscription(self) -> float:
+        """cos(π/sides): face distance of the inscribed polygon over its circumradius."""
+        return math.cos(math.pi / self.sides)
+
+    def diagonal_normals(self) -> list[tuple[float, float]]:
+        """The polygon's face normals off the x and y axes (one per pair of opposite faces)."""
+        k = self.sides // 2
+        return [(math.cos(math.pi * j / k), math.sin(math.pi * j / k)) for j in range(k) if j % (k // 2)]
 
     def __post_init__(self) -> None:
         for name in ("tau_s", "a_max_m_s2", "v_max_h_m_s", "v_max_up_m_s", "v_max_down_m_s"):
@@ -48,6 +61,8 @@ class LoopModel:
                 raise ValueError(f"{name} must be positive and finite, got {v}")
         if not 0.0 < self.a_vertical_share < 1.0:
             raise ValueError(f"a_vertical_share must be in (0, 1), got {self.a_vertical_share}")
+        if self.sides < 4 or self.sides % 4:
+            raise ValueError(f"sides must be a positive multiple of 4, got {self.sides}")
 
 
 @dataclass(frozen=True)
@@ -96,6 +111,7 @@ class VelocityLoopMpc:
         p, v = x0[0:3], x0[3:6]
         f = weights.slack * (s + s * s)
         acc, pos, udiag = [], [], []
+        normals = model.diagonal_normals()
         last = u_prev
         for i in range(N):
             u = U[:, i]
@@ -108,8 +124,8 @@ class VelocityLoopMpc:
             du = u - last
             f += w[i] * ca.dot(d, d) + weights.velocity * ca.dot(dv, dv) + weights.smooth * ca.dot(du, du)
             last = u
-            acc.append(ca.vertcat(a[0], a[1], (a[0] + a[1]) / math.sqrt(2), (a[0] - a[1]) / math.sqrt(2), a[2]))
-            udiag.append(ca.vertcat((u[0] + u[1]) / math.sqrt(2), (u[0] - u[1]) / math.sqrt(2)))
+            acc.append(ca.vertcat(a[0], a[1], *[c * a[0] + sn * a[1] for c, sn in normals], a[2]))
+            udiag.append(ca.vertcat(*[c * u[0] + sn * u[1] for c, sn in normals]))
             pos.append(ca.vertcat(p + s, p - s))
         g = ca.vertcat(*acc, *udiag, *pos)
         x = ca.vertcat(ca.vec(U), s)
@@ -131,12 +147,12 @@ class VelocityLoopMpc:
             states.append(ca.vertcat(p, v))
         self._predict = ca.Function("predict", [x, par], [ca.horzcat(*states)])
         # constant bounds
-        ah = model.a_max_m_s2 * math.sqrt(1.0 - model.a_vertical_share**2) * _C8
+        ah = model.a_max_m_s2 * math.sqrt(1.0 - model.a_vertical_share**2) * model.inscription
         az = model.a_max_m_s2 * model.a_vertical_share
-        a_hi = np.tile([ah, ah, ah, ah, az], N)
-        vh = model.v_max_h_m_s * _C8
+        a_hi = np.tile([ah] * (2 + len(normals)) + [az], N)
+        vh = model.v_max_h_m_s * model.inscription
         self._lbg_acc, self._ubg_acc = -a_hi, a_hi
-        self._udiag = np.full(2 * N, vh)
+        self._udiag = np.full(len(normals) * N, vh)
         self._vh = vh
         self._x0_guess = np.zeros(3 * N + 1)
         # one solve at build time: the plugin's first call loads and allocates, never inside the stream

@@ -183,7 +183,7 @@ class PlanTracker:
         u0 = sol.commands[0]
         if cfg.held_stages:
             m = cfg.model
-            vx = min(m.v_max_h_m_s * math.cos(math.pi / 8), self.limits.v_max_m_s)
+            vx = min(m.v_max_h_m_s * m.inscription, self.limits.v_max_m_s)
             vz = (min(m.v_max_down_m_s, self.limits.v_max_m_s), min(m.v_max_up_m_s, self.limits.v_max_m_s))
             u0 = shoot_held_command(m, x, sol.positions[0], u0, h, np.array([-vx, -vx, -vz[0]]),
                                     np.array([vx, vx, vz[1]]))
