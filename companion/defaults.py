@@ -31,8 +31,9 @@ MOTION_MODELS = ("p1",)  # the paper's single target model (eq. target_dynamics 
 # --- not in the paper ----------------------------------------------------------------------------------
 #: the drones' solver: the exact structured branch-and-bound; "scip" and "gurobi" are cross-checks
 BACKEND = "bnb"
-#: per-solve work budget of "bnb" in node QPs (deterministic, unlike a time limit); 0: exact
-QP_LIMIT = 60
+#: per-solve work budget of "bnb" in node QPs (deterministic, unlike a time limit); 0: exact. 150: the knee of
+#: the regret on the stored companion-like instances (docs/planner.md "Budget"); no budget proves most 9-agent solves
+QP_LIMIT = 150
 TIME_LIMIT_S = 10.0
 #: hard separation between the agents' plans (m), and the obstacle inflation: vehicle radius + tracking margin
 MIN_SEPARATION_M = 5.0

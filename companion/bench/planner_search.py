@@ -4,12 +4,13 @@
     python -m companion.bench.planner_search --write tests/data/search_instances.json   # redraw the set
 
 Five groups, each one sequential round (or two) of the bench's clustered scenarios (`instances`), the
-peers' plans from the companion's budgeted solve (`qp_limit` 60), so every instance is one a drone
+peers' plans from a budgeted solve (`qp_limit` 60, `DRAW_QP_LIMIT`), so every instance is one a drone
 meets: `c9T5w1` (9 agents, T = 5, w = 1, the target's own goal; 2 rounds), `c9T5w1071` (w = 10, 7, 1),
 `c3T10`, `c7T10` (T = 10, the target's goal) and `c9T5tp` (9 agents, T = 5, every goal the target's last
 predicted position, the companion's default `[planner] agent_goal`; 2 rounds). Each instance is solved
 by `branch_and_bound` on its disjunctive form under a time limit (3 s at T = 5, 5 s at T = 10), under
-the companion's QP budget (60) and under its 9-agent time slot (94 ms). Node and QP counts do not
+the companion's QP budget (`defaults.QP_LIMIT`) and under its 9-agent time slot (94 ms); `--budgets`
+adds each budget's proved share, regret against the best objective found and time. Node and QP counts do not
 depend on the machine except where the time limit ends the search.
 
 The set is stored (`tests/data/search_instances.json`, the `trackjam plan` format) so that every
@@ -26,6 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
+from companion import defaults as D
 from companion.bench.instances import constant_velocity_plan, make_scenario
 from companion.core.planning.backends.bnb import branch_and_bound
 from companion.core.planning.p3 import P3Problem, Weights, solve_p3
@@ -41,7 +43,10 @@ GROUPS: dict[str, tuple[int, int, int, Weights, int, bool, float]] = {
     "c7T10": (14, 7, 10, Weights(), 1, False, 5.0),
     "c9T5tp": (21, 9, 5, Weights(), 2, True, 3.0),
 }
-QP_BUDGET, SLOT_S = 60, 0.094
+#: the budget the stored set's peers' plans were solved with (a redraw keeps it, so the set stays the same)
+DRAW_QP_LIMIT = 60
+#: the companion's budget (`[planner] qp_limit`) and its 9-agent slot
+QP_BUDGET, SLOT_S = D.QP_LIMIT, 0.094
 
 
 def group_instances(name: str) -> list[P3Problem]:
@@ -54,11 +59,32 @@ def group_instances(name: str) -> list[P3Problem]:
         plans = {k + 1: constant_velocity_plan(s, T) for k, s in enumerate(sc.agent_states)}
         for k in range(n):
             p = replace(sc.p3(k, {i: q for i, q in plans.items() if i != k + 1}), goal=goal)
-            r = solve_p3(p, qp_limit=QP_BUDGET)
+            r = solve_p3(p, qp_limit=DRAW_QP_LIMIT)
             if r.usable and r.positions is not None:
                 plans[k + 1] = r.positions
             out.append(p)
     return out
+
+
+def _budget_line(q: int, got: list[dict]) -> str:
+    """One budget's line: proved optimal, regret (objective − the best objective any solve of the instance
+    found, in the objective's units; an instance no budgeted solve gave a plan for is counted apart) and time."""
+    regrets, times, proved, none, infeasible = [], [], 0, 0, 0
+    for x in got:
+        b = x[f"at{q}qp"]
+        found = [v for v in [x["objective"]] + [x[k]["objective"] for k in x if k.startswith("at")] if v is not None]
+        times.append(b["t"])
+        proved += b["status"] == "optimal"
+        if not found:  # the hard constraints leave no plan (the companion flies the recovery form)
+            infeasible += 1
+        elif b["objective"] is None:
+            none += 1
+        else:
+            regrets.append(b["objective"] - min(found))
+    r = np.asarray(regrets) if regrets else np.zeros(1)
+    t = 1e3 * np.asarray(times)
+    return (f"{'':>10} at {q} QPs: optimal {proved} of {len(got)}, regret mean {r.mean():.2f} max {r.max():.2f}"
+            f"{f', {none} without a plan' if none else ''}{f', {infeasible} infeasible' if infeasible else ''}; time p50 {np.median(t):.1f} max {t.max():.1f} ms")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -67,6 +93,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", default=None, help="also write the per-instance rows here")
     ap.add_argument("--instances", default=str(STORED), help="the stored set (default: %(default)s)")
     ap.add_argument("--write", default=None, help="draw the set afresh and write it here, then stop")
+    ap.add_argument("--budgets", type=int, nargs="*", default=[],
+                    help="also solve under these QP budgets and print each one's optimal share and regret")
     args = ap.parse_args(argv)
     names = [g for g in args.only.split(",") if g]
     bad = [g for g in names if g not in GROUPS]
@@ -80,7 +108,7 @@ def main(argv: list[str] | None = None) -> int:
         stored = json.load(fh)
     rows = []
     print(f"{'group':>10} {'n':>3} {'optimal':>8} {'nodes med':>9} {'nodes':>7} {'QPs':>8} {'t med s':>8} {'t sum s':>8} "
-          f"{'opt@60QP':>8} {'opt@94ms':>8}")
+          f"{f'opt@{QP_BUDGET}QP':>9} {'opt@94ms':>8}")
     for g in names:
         got = []
         for i, p in enumerate(problem_from_json(raw) for raw in stored[g]):
@@ -90,13 +118,20 @@ def main(argv: list[str] | None = None) -> int:
             dt = time.perf_counter() - t0
             budget = branch_and_bound(dq, qp_limit=QP_BUDGET)
             slot = branch_and_bound(dq, time_limit=SLOT_S)
-            got.append(dict(group=g, i=i, status=r.status, nodes=r.nodes, qps=r.qps, t=dt, objective=r.objective,
-                            bound=r.bound, budget=budget.status, slot=slot.status))
+            row = dict(group=g, i=i, status=r.status, nodes=r.nodes, qps=r.qps, t=dt, objective=r.objective,
+                       bound=r.bound, budget=budget.status, slot=slot.status)
+            for q in args.budgets:
+                t1 = time.perf_counter()
+                b = branch_and_bound(dq, qp_limit=q)
+                row[f"at{q}qp"] = dict(status=b.status, objective=b.objective, t=time.perf_counter() - t1, qps=b.qps)
+            got.append(row)
         rows += got
         print(f"{g:>10} {len(got):>3} {sum(x['status'] == 'optimal' for x in got):>8} "
               f"{np.median([x['nodes'] for x in got]):>9.0f} {sum(x['nodes'] for x in got):>7} "
               f"{sum(x['qps'] for x in got):>8} {np.median([x['t'] for x in got]):>8.3f} {sum(x['t'] for x in got):>8.2f} "
-              f"{sum(x['budget'] == 'optimal' for x in got):>8} {sum(x['slot'] == 'optimal' for x in got):>8}")
+              f"{sum(x['budget'] == 'optimal' for x in got):>9} {sum(x['slot'] == 'optimal' for x in got):>8}")
+        for q in args.budgets:
+            print(_budget_line(q, got))
     if args.json:
         with open(args.json, "w", encoding="utf-8") as fh:
             json.dump(rows, fh, indent=1)
