@@ -8,6 +8,7 @@ to drop the input (for the drop counter's log), or None when it is usable.
 """
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -28,19 +29,36 @@ MAX_WEIGHT = 1.0e4
 
 @dataclass(frozen=True)
 class Bounds:
-    """The mission's area (ENU, m) and the agents' speed limit, with the slack above."""
+    """The mission's area (ENU, m) and the agents' speed limit, with the slack above.
+
+    The checks run on every peer message (~20 a step) on a few numbers each, so they loop in plain Python
+    floats rather than build arrays: the same IEEE comparisons, sums and square roots as numpy's."""
 
     area_min_enu_m: tuple[float, float, float]
     area_max_enu_m: tuple[float, float, float]
     v_max_m_s: float
 
-    def _inside(self, points: np.ndarray, slack: float) -> bool:
-        lo = np.asarray(self.area_min_enu_m) - slack
-        hi = np.asarray(self.area_max_enu_m) + slack
-        return bool(np.all(points >= lo) and np.all(points <= hi))
+    def _inside(self, points: np.ndarray | Sequence[Sequence[float]], slack: float) -> bool:
+        rows = points.tolist() if isinstance(points, np.ndarray) else points
+        (l0, l1, l2), (h0, h1, h2) = self.area_min_enu_m, self.area_max_enu_m
+        l0, l1, l2, h0, h1, h2 = (float(l0) - slack, float(l1) - slack, float(l2) - slack,
+                                  float(h0) + slack, float(h1) + slack, float(h2) + slack)
+        for x, y, z in rows:
+            x, y, z = float(x), float(y), float(z)
+            if not (l0 <= x <= h0 and l1 <= y <= h1 and l2 <= z <= h2):
+                return False
+        return True
 
-    def _speed_ok(self, velocities: np.ndarray) -> bool:
-        return bool(np.all(np.linalg.norm(velocities, axis=-1) <= SPEED_SLACK * self.v_max_m_s))
+    def _speed_ok(self, velocities: np.ndarray | Sequence[float] | Sequence[Sequence[float]]) -> bool:
+        rows = velocities.tolist() if isinstance(velocities, np.ndarray) else velocities
+        if rows and not isinstance(rows[0], (list, tuple)):
+            rows = [rows]
+        limit = SPEED_SLACK * self.v_max_m_s
+        for x, y, z in rows:
+            x, y, z = float(x), float(y), float(z)
+            if not math.sqrt(x * x + y * y + z * z) <= limit:  # numpy's norm: ((x² + y²) + z²), rounded root
+                return False
+        return True
 
 
 def step_window(step: int, current_step: int | None) -> str | None:
@@ -50,24 +68,25 @@ def step_window(step: int, current_step: int | None) -> str | None:
     return None
 
 
+_JITTER = 1e-9 * np.eye(6)
+
+
 def estimate_problem(msg: schema.Estimate, bounds: Bounds) -> str | None:
-    mean = np.asarray(msg.mean_enu, float)
-    if not bounds._inside(mean[None, 0:3], AREA_SLACK_M):
+    if not bounds._inside((msg.mean_enu[0:3],), AREA_SLACK_M):
         return "implausible estimate: position far outside the area"
-    P = np.asarray(msg.covariance_enu, float)
-    if np.max(np.abs(P)) > MAX_VARIANCE:
+    if max(abs(float(v)) for row in msg.covariance_enu for v in row) > MAX_VARIANCE:
         return "implausible estimate: covariance entry too large"
     try:
-        np.linalg.cholesky(P + 1e-9 * np.eye(6))
+        np.linalg.cholesky(np.asarray(msg.covariance_enu, float) + _JITTER)
     except np.linalg.LinAlgError:
         return "implausible estimate: covariance not positive definite"
     return None
 
 
 def plan_problem(msg: schema.Plan, bounds: Bounds) -> str | None:
-    if not bounds._inside(np.asarray(msg.positions_enu, float), AREA_SLACK_M):
+    if not bounds._inside(msg.positions_enu, AREA_SLACK_M):
         return "implausible plan: positions far outside the area"
-    if not bounds._speed_ok(np.asarray(msg.velocities_enu, float)):
+    if not bounds._speed_ok(msg.velocities_enu):
         return "implausible plan: velocities above the speed limit"
     return None
 

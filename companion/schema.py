@@ -365,6 +365,32 @@ def decode(data: bytes | bytearray | memoryview, expected: type[M] | None = None
     raw = bytes(data)
     if len(raw) > MAX_MESSAGE_BYTES:
         raise SchemaError(f"message of {len(raw)} bytes exceeds {MAX_MESSAGE_BYTES}", key)
+    msg = _decode_valid(raw)
+    if msg is None:
+        msg = _decode_checked(raw, key)
+    if expected is not None and not isinstance(msg, expected):
+        raise SchemaError(f"expected {expected.__name__}, got {type(msg).__name__}", key)
+    return msg
+
+
+def _decode_valid(raw: bytes) -> Any:
+    """The message, parsed and validated in one pass by pydantic's own JSON parser, when it is plainly valid;
+    else None, and `_decode_checked` decides (and says why). Every message every companion receives comes
+    through here (~30 a step), and parsing the JSON apart first costs a third more. It accepts exactly what
+    `_decode_checked` accepts and returns the same message: both take the last of duplicate keys and refuse the
+    same malformed JSON; the NaN/Infinity literals that `json.loads` would parse (and we refuse) go to the
+    checked path, and so does a message without an explicit `version` (the field's default would fill it in)."""
+    if b"NaN" in raw or b"Infinity" in raw:
+        return None
+    try:
+        msg = _ADAPTER.validate_json(raw)
+    except ValidationError:
+        return None
+    return msg if "version" in msg.model_fields_set else None
+
+
+def _decode_checked(raw: bytes, key: str | None) -> Any:
+    """The message, or SchemaError with the first reason it is refused: JSON, object, version, then fields."""
     try:
         obj = json.loads(raw, parse_constant=_refuse_constant)
     except (UnicodeDecodeError, json.JSONDecodeError, _NonFinite) as exc:
@@ -375,12 +401,9 @@ def decode(data: bytes | bytearray | memoryview, expected: type[M] | None = None
     if version != SCHEMA_VERSION:
         raise SchemaError(f"schema version {version!r} is not {SCHEMA_VERSION}", key)
     try:
-        msg = _ADAPTER.validate_python(obj)
+        return _ADAPTER.validate_python(obj)
     except ValidationError as exc:
         raise SchemaError(format_errors(exc), key) from None
-    if expected is not None and not isinstance(msg, expected):
-        raise SchemaError(f"expected {expected.__name__}, got {type(msg).__name__}", key)
-    return msg
 
 
 def decode_from(key: str, data: bytes | bytearray | memoryview, expected: type[M] | None = None) -> Any:

@@ -154,3 +154,49 @@ def test_keys_and_id_check() -> None:
             keys.estimate(bad, 1)
     with pytest.raises(ValueError):
         keys.estimate("m", 0)
+
+
+_VALUES = ["NaN", "-Infinity", "1e400", "-0", "0", "1", "1.0", "true", "false", "null", '"1"', '"x"', "[]", "{}", "[1, 2]",
+           '"' + "y" * 1001 + '"', "01", "1.", ".5", '"\\ud800"', '"\\u00e9"', "256", "-1", "1e-320", "12345678901234567890"]
+
+
+def _mutations(raw: bytes, rng: np.random.Generator) -> list[bytes]:
+    """Byte edits and value swaps of one valid payload: cases the one-pass parser must agree on with the checked path."""
+    text = raw.decode()
+    out = [raw, raw + b" ", b" " + raw, raw + b"x", raw[:-1], b"\xef\xbb\xbf" + raw, raw.replace(b'"version":1,', b""),
+           raw.replace(b'"version":1', b'"version":1.0'), raw.replace(b'"version":1', b'"version":true'),
+           raw.replace(b'"version":1', b'"version":"1"'), raw[:-1] + b',"version":2}', b'{"version":2,' + raw[1:]]
+    values = [(m.start(), m.end()) for m in __import__("re").finditer(r'(?<=:)(-?[0-9.eE+-]+|true|false|null|"[^"]*")', text)]
+    for _ in range(60):
+        a, b = values[rng.integers(len(values))]
+        out.append((text[:a] + _VALUES[rng.integers(len(_VALUES))] + text[b:]).encode())
+    for _ in range(20):
+        i = int(rng.integers(len(raw)))
+        out.append(raw[:i] + bytes([int(rng.integers(256))]) + raw[i + 1:])
+    for _ in range(10):  # a key repeated with another value: the last one counts in both
+        a, b = values[rng.integers(len(values))]
+        k = text.rfind('"', 0, a - 1)
+        key = text[text.rfind('"', 0, k) : a]
+        out.append((text[:-1] + "," + key + _VALUES[rng.integers(len(_VALUES))] + "}").encode())
+    return out
+
+
+@pytest.mark.parametrize("msg", _all_messages(), ids=lambda m: m.kind)
+def test_one_pass_decode_accepts_what_the_checked_path_accepts(msg: s._Message) -> None:
+    """`decode` parses plainly valid payloads in one pass (`_decode_valid`) and sends the rest to the checked path
+    (`_decode_checked`, which names the reason): over mutated payloads the result is the same message or the same error."""
+    rng = np.random.default_rng(7)
+    for raw in _mutations(s.encode(msg), rng):
+        try:
+            want: object = s._decode_checked(raw, "k")
+        except SchemaError as exc:
+            want = ("refused", exc.reason)
+        except RecursionError:
+            continue
+        fast = s._decode_valid(raw)
+        assert fast is None or (fast == want and type(fast) is type(want)), raw
+        try:
+            got: object = s.decode(raw, key="k")
+        except SchemaError as exc:
+            got = ("refused", exc.reason)
+        assert got == want and type(got) is type(want), raw

@@ -63,3 +63,32 @@ def test_signing_key_files(tmp_path) -> None:
     assert "abcd" not in str(err.value)  # the key's content is never in a message
     with pytest.raises(SigningKeyError):
         load_signing_key(tmp_path / "missing")
+
+
+def _inside_numpy(b: pl.Bounds, points: np.ndarray, slack: float) -> bool:
+    """The checks as numpy writes them: the plain-float loops must give the same answer on every input."""
+    lo, hi = np.asarray(b.area_min_enu_m) - slack, np.asarray(b.area_max_enu_m) + slack
+    return bool(np.all(points >= lo) and np.all(points <= hi))
+
+
+def _speed_ok_numpy(b: pl.Bounds, v: np.ndarray) -> bool:
+    return bool(np.all(np.linalg.norm(v, axis=-1) <= pl.SPEED_SLACK * b.v_max_m_s))
+
+
+def test_plausibility_checks_agree_with_numpy_at_and_around_the_limits() -> None:
+    rng = np.random.default_rng(3)
+    lim = pl.SPEED_SLACK * B.v_max_m_s
+    edges = [-pl.AREA_SLACK_M, 300.0 + pl.AREA_SLACK_M, 100.0 + pl.AREA_SLACK_M, 0.0]
+    for _ in range(3000):
+        pts = rng.uniform(-1500, 1500, (int(rng.integers(1, 6)), 3))
+        if rng.random() < 0.5:  # coordinates exactly on (or one ulp beside) the slackened box
+            i, j = rng.integers(pts.shape[0]), rng.integers(3)
+            pts[i, j] = np.nextafter(edges[rng.integers(4)], rng.choice([-np.inf, np.inf])) if rng.random() < 0.5 \
+                else edges[rng.integers(4)]
+        assert B._inside(pts, pl.AREA_SLACK_M) == _inside_numpy(B, pts, pl.AREA_SLACK_M)
+        assert B._inside(tuple(map(tuple, pts)), pl.AREA_SLACK_M) == _inside_numpy(B, pts, pl.AREA_SLACK_M)
+        v = rng.normal(0, 1, (int(rng.integers(1, 6)), 3))
+        v *= (lim * rng.choice([1.0, 1 - 1e-16, 1 + 1e-16, rng.uniform(0.5, 1.5)])) / np.linalg.norm(v, axis=-1)[:, None]
+        assert B._speed_ok(v) == _speed_ok_numpy(B, v) and B._speed_ok(tuple(map(tuple, v))) == _speed_ok_numpy(B, v)
+        assert B._speed_ok(v[0]) == _speed_ok_numpy(B, v[0])
+    assert B._inside(np.zeros((0, 3)), 0.0) and B._speed_ok(np.zeros((0, 3)))
