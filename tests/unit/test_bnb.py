@@ -248,3 +248,26 @@ def test_a_budgeted_search_without_a_hint_dives_to_a_plan() -> None:
     res = bnb.branch_and_bound(dq, qp_limit=60)
     assert res.U is not None and res.objective is not None and np.isfinite(res.objective)
     assert res.qps <= 61
+
+
+def test_a_budget_too_small_for_the_probe_goes_to_the_search(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Instance 4 of the stored c9T5w1 group at 150 QPs: probing (one QP per option with rows) does not fit the
+    budget; cut short it drops nothing and leaves the restarted search no QPs (time_limit at 151 QPs), while the
+    search carried on proves the optimum in 140 (bnb.PROBE_FITS)."""
+    import json
+    from pathlib import Path
+
+    from companion.core.planning.backends import bnb
+    from companion.instances import problem_from_json
+
+    stored = json.loads((Path(__file__).resolve().parents[1] / "data" / "search_instances.json").read_text())
+    dq = p3_disjunctive(problem_from_json(stored["c9T5w1"][4]))
+    assert bnb._probe_cost(dq) >= 150
+    res = bnb.branch_and_bound(dq, qp_limit=150)
+    assert res.status == "optimal" and res.qps <= 150
+    with monkeypatch.context() as m:
+        m.setattr(bnb, "PROBE_FITS", False)
+        cut = bnb.branch_and_bound(dq, qp_limit=150)
+    assert cut.status == "time_limit" and cut.objective > res.objective + 0.5
+    exact = bnb.branch_and_bound(dq)
+    assert exact.status == "optimal" and _rel(exact.objective, res.objective) < 1e-9

@@ -420,6 +420,9 @@ def _search(
 
 
 PROBE_AFTER_NODES = 30
+#: under a QP budget smaller than the probe's cost (one QP per option with rows), search on instead of probing:
+#: a probe cut short by the budget drops nothing and leaves the restarted search no QPs
+PROBE_FITS = True
 MAX_OPEN_NODES = 200_000  # a queue this long (~100 MB) ends the search like a deadline
 
 
@@ -450,6 +453,11 @@ def _probe(dq: DisjunctiveQP, incumbent: float, abs_tol: float, qp_limit: int | 
                 keep.append(o)
         out.append(replace(d, options=tuple(keep)))
     return DisjunctiveQP(dq.H, dq.f, dq.r, dq.u_lb, dq.u_ub, dq.A0, dq.lo0, dq.hi0, tuple(out)), qp.calls
+
+
+def _probe_cost(dq: DisjunctiveQP) -> int:
+    """The node QPs `_probe` takes: one per option with rows."""
+    return sum(1 for d in dq.disjunctions for o in d.options if o.b.size)
 
 
 def _incumbent_from_hint(dq: DisjunctiveQP, hint: Array | None) -> tuple[float, Array] | None:
@@ -491,10 +499,13 @@ def branch_and_bound(
     still optimal (to `abs_tol`), and among exactly tied optima the hint is kept.
 
     `qp_limit` bounds the node QPs of the whole solve (search, probing and restart), a
-    deterministic budget; with `time_limit` too, whichever comes first ends it.
+    deterministic budget; with `time_limit` too, whichever comes first ends it. A budget below the
+    probe's cost (`_probe_cost`, `PROBE_FITS`) is spent on the search alone, without the probe.
     """
     t0 = clock()
     start = _incumbent_from_hint(dq, hint)
+    if PROBE_FITS and qp_limit is not None and probe_after is not None and _probe_cost(dq) >= qp_limit:
+        probe_after = None  # the budget cannot pay for the probe: what is left of it goes to the search
     first = _search(dq, time_limit, clock, abs_tol, node_limit=probe_after, incumbent=start, qp_limit=qp_limit)
     if first.status != "node_limit":
         return first
