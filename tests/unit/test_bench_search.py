@@ -27,7 +27,7 @@ def test_search_bench_names_an_unknown_group() -> None:
 
 
 def test_search_bench_budgets_report_regret_against_the_proved_optimum(tmp_path: Path) -> None:
-    """c3T10: instance 0 needs more than 60 QPs (docs/planner.md); at a budget every instance's regret is ≥ 0 and
+    """c3T10: instance 1 is not proved in 60 QPs, all three are in 1000; at a budget every instance's regret is ≥ 0 and
     0 where the budgeted solve proved its plan optimal."""
     out_json = tmp_path / "rows.json"
     out = subprocess.run([sys.executable, "-m", "companion.bench.planner_search", "--only", "c3T10", "--budgets", "60",
@@ -41,5 +41,5 @@ def test_search_bench_budgets_report_regret_against_the_proved_optimum(tmp_path:
             assert b["objective"] >= r["objective"] - 1e-6 * max(1.0, abs(r["objective"]))
             if b["status"] == "optimal":
                 assert abs(b["objective"] - r["objective"]) <= 1e-6 * max(1.0, abs(r["objective"]))
-    assert all(r["at1000qp"]["status"] == "optimal" for r in rows)
+    assert all(r["at1000qp"]["status"] == "optimal" for r in rows) and rows[1]["at60qp"]["status"] == "time_limit"
     assert "at 60 QPs: optimal" in out.stdout and "at 1000 QPs: optimal 3 of 3, regret mean 0.00" in out.stdout
