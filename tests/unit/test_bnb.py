@@ -251,9 +251,9 @@ def test_a_budgeted_search_without_a_hint_dives_to_a_plan() -> None:
 
 
 def test_a_budget_too_small_for_the_probe_goes_to_the_search(monkeypatch: pytest.MonkeyPatch) -> None:
-    """Instance 4 of the stored c9T5w1 group at 150 QPs: probing (one QP per option with rows) does not fit the
-    budget; cut short it drops nothing and leaves the restarted search no QPs (time_limit at 151 QPs), while the
-    search carried on proves the optimum in 140 (bnb.PROBE_FITS)."""
+    """Instance 4 of the stored c9T5w1 group: probing after 30 nodes (516 QPs, one per option with rows) does not
+    fit what is left of a 150- or a 600-QP budget; cut short it drops nothing and leaves the restarted search no QPs
+    (time_limit at 151 / 601 QPs), while the search carried on proves the optimum in 140 (bnb.PROBE_FITS)."""
     import json
     from pathlib import Path
 
@@ -262,12 +262,13 @@ def test_a_budget_too_small_for_the_probe_goes_to_the_search(monkeypatch: pytest
 
     stored = json.loads((Path(__file__).resolve().parents[1] / "data" / "search_instances.json").read_text())
     dq = p3_disjunctive(problem_from_json(stored["c9T5w1"][4]))
-    assert bnb._probe_cost(dq) >= 150
-    res = bnb.branch_and_bound(dq, qp_limit=150)
-    assert res.status == "optimal" and res.qps <= 150
-    with monkeypatch.context() as m:
-        m.setattr(bnb, "PROBE_FITS", False)
-        cut = bnb.branch_and_bound(dq, qp_limit=150)
-    assert cut.status == "time_limit" and cut.objective > res.objective + 0.5
+    assert 150 < bnb._probe_cost(dq) < 600
+    for budget in (150, 600):
+        res = bnb.branch_and_bound(dq, qp_limit=budget)
+        assert res.status == "optimal" and res.qps <= 150
+        with monkeypatch.context() as m:
+            m.setattr(bnb, "PROBE_FITS", False)
+            cut = bnb.branch_and_bound(dq, qp_limit=budget)
+        assert cut.status == "time_limit" and cut.objective > res.objective + 0.5
     exact = bnb.branch_and_bound(dq)
     assert exact.status == "optimal" and _rel(exact.objective, res.objective) < 1e-9

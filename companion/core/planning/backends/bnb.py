@@ -232,6 +232,7 @@ class _Node:
 def _search(
     dq: DisjunctiveQP, time_limit: float | None, clock: Callable[[], float], abs_tol: float,
     node_limit: int | None = None, incumbent: tuple[float, Array] | None = None, qp_limit: int | None = None,
+    probe_cost: int | None = None,
 ) -> BnbResult:
     """Exact best-first search; `abs_tol` (relative to max(1, |objective|)) is the proof tolerance.
 
@@ -366,7 +367,8 @@ def _search(
             timed_out = True  # memory guard: stop as on a deadline, with the incumbent and its gap
             why = "open-node limit"
             break
-        if node_limit is not None and nodes >= node_limit:
+        if node_limit is not None and nodes >= node_limit and (
+                probe_cost is None or qp_limit is None or qp_limit - qp.calls >= probe_cost):
             return BnbResult("node_limit", best_U, best_val, heap[0].bound, nodes, qp.calls, "node limit")
         node = heapq.heappop(heap)
         if not node.evaluated:
@@ -420,8 +422,8 @@ def _search(
 
 
 PROBE_AFTER_NODES = 30
-#: under a QP budget smaller than the probe's cost (one QP per option with rows), search on instead of probing:
-#: a probe cut short by the budget drops nothing and leaves the restarted search no QPs
+#: when what is left of a QP budget at the node limit is less than the probe's cost (one QP per option with
+#: rows), search on instead of probing: a probe cut short by the budget drops nothing and leaves the restart no QPs
 PROBE_FITS = True
 MAX_OPEN_NODES = 200_000  # a queue this long (~100 MB) ends the search like a deadline
 
@@ -499,14 +501,16 @@ def branch_and_bound(
     still optimal (to `abs_tol`), and among exactly tied optima the hint is kept.
 
     `qp_limit` bounds the node QPs of the whole solve (search, probing and restart), a
-    deterministic budget; with `time_limit` too, whichever comes first ends it. A budget below the
-    probe's cost (`_probe_cost`, `PROBE_FITS`) is spent on the search alone, without the probe.
+    deterministic budget; with `time_limit` too, whichever comes first ends it. When what is left
+    of the budget at `probe_after` nodes cannot pay for the probe (`_probe_cost`, `PROBE_FITS`), the
+    search goes on without it.
     """
     t0 = clock()
     start = _incumbent_from_hint(dq, hint)
-    if PROBE_FITS and qp_limit is not None and probe_after is not None and _probe_cost(dq) >= qp_limit:
-        probe_after = None  # the budget cannot pay for the probe: what is left of it goes to the search
-    first = _search(dq, time_limit, clock, abs_tol, node_limit=probe_after, incumbent=start, qp_limit=qp_limit)
+    # what is left of a budget that cannot pay for the probe goes to the search
+    probe_cost = _probe_cost(dq) if PROBE_FITS and qp_limit is not None and probe_after is not None else None
+    first = _search(dq, time_limit, clock, abs_tol, node_limit=probe_after, incumbent=start, qp_limit=qp_limit,
+                    probe_cost=probe_cost)
     if first.status != "node_limit":
         return first
 
