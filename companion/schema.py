@@ -56,7 +56,7 @@ import json
 import re
 from typing import Annotated, Any, Literal, TypeVar, Union
 
-from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError, field_validator, model_validator
 
 SCHEMA_VERSION = 1
 #: Larger payloads are refused before parsing.
@@ -94,6 +94,13 @@ class _Message(BaseModel):
     sender: Sender
     time_pertaining: Time
     time_sent: Time
+
+    @field_validator("version", mode="before")
+    @classmethod
+    def _integer_version(cls, v: Any) -> Any:
+        if type(v) is not int:  # JSON `true` equals 1 in Python: a version is an integer, nothing else
+            raise ValueError(f"schema version {v!r} is not an integer")
+        return v
 
     @property
     def sender_agent_id(self) -> int | None:
@@ -417,7 +424,7 @@ def _decode_checked(raw: bytes, key: str | None) -> Any:
     if not isinstance(obj, dict):
         raise SchemaError("message is not a JSON object", key)
     version = obj.get("version")
-    if version != SCHEMA_VERSION:
+    if type(version) is not int or version != SCHEMA_VERSION:
         raise SchemaError(f"schema version {version!r} is not {SCHEMA_VERSION}", key)
     try:
         return _ADAPTER.validate_python(obj)

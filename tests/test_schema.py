@@ -200,3 +200,12 @@ def test_one_pass_decode_accepts_what_the_checked_path_accepts(msg: s._Message) 
         except SchemaError as exc:
             got = ("refused", exc.reason)
         assert got == want and type(got) is type(want), raw
+
+
+@pytest.mark.parametrize("version", [b"true", b"1.0", b'"1"'])
+def test_a_version_that_only_equals_one_is_refused(version: bytes) -> None:
+    """JSON `true` == 1 in Python: the version must be the integer itself, on both decode paths."""
+    msg = s.SimTick(sender="bridge", time_pertaining=0.1, time_sent=0.1, step=0, substep=1, sim_time_s=0.1)
+    bad = s.encode(msg).replace(b'"version":1', b'"version":' + version)
+    with pytest.raises(s.SchemaError, match="version"):
+        s.decode(bad)
