@@ -64,7 +64,7 @@ ZENOH_PORT_BASE = 7447
 AGENT_MODEL = "zoh"
 #: the plan tracker (companion.tracking, docs/tracker.md), with feedforward where the autopilot takes it; the
 #: autopilot's closed velocity loop per flavour (time constant, acceleration limit) as the emulated vehicles'
-TRACKER_ENABLED = False  # measured to slow the team: docs/tracker.md, "In the companion"
+TRACKER_ENABLED = True  # flies the plans to p95 0.06 m against 0.81 m holding v_{t+1}: docs/tracker.md "SITL results"
 TRACKER_FEEDFORWARD = True
 TRACKER_TAU_PX4_S = 0.3
 TRACKER_TAU_ARDUPILOT_S = 0.3

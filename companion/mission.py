@@ -339,7 +339,7 @@ class ZenohIn(Strict):
 
 
 class TrackerIn(Strict):
-    """`[tracker]`: the plan tracker (docs/tracker.md); off (the default), the stream holds the plan's next velocity."""
+    """`[tracker]`: the plan tracker (docs/tracker.md), on by default; off, the stream holds the plan's next velocity."""
 
     enabled: bool = D.TRACKER_ENABLED  # false: stream the plan's next velocity v_{t+1} for the whole step
     feedforward: bool = D.TRACKER_FEEDFORWARD  # velocity + acceleration to the autopilot; false: velocity only

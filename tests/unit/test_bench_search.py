@@ -27,19 +27,20 @@ def test_search_bench_names_an_unknown_group() -> None:
 
 
 def test_search_bench_budgets_report_regret_against_the_proved_optimum(tmp_path: Path) -> None:
-    """c3T10: instance 1 is not proved in 60 QPs, all three are in 1000; at a budget every instance's regret is ≥ 0 and
-    0 where the budgeted solve proved its plan optimal."""
+    """c3T10: some instance is not proved in 10 QPs, all three are in 1000; at a budget every instance's regret is ≥ 0
+    and 0 where the budgeted solve proved its plan optimal."""
     out_json = tmp_path / "rows.json"
-    out = subprocess.run([sys.executable, "-m", "companion.bench.planner_search", "--only", "c3T10", "--budgets", "60",
+    out = subprocess.run([sys.executable, "-m", "companion.bench.planner_search", "--only", "c3T10", "--budgets", "10",
                           "1000", "--json", str(out_json)], cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stderr
     rows = json.loads(out_json.read_text())
     for r in rows:
-        for q in (60, 1000):
+        for q in (10, 1000):
             b = r[f"at{q}qp"]
             assert b["qps"] <= q and b["objective"] is not None
             assert b["objective"] >= r["objective"] - 1e-6 * max(1.0, abs(r["objective"]))
             if b["status"] == "optimal":
                 assert abs(b["objective"] - r["objective"]) <= 1e-6 * max(1.0, abs(r["objective"]))
-    assert all(r["at1000qp"]["status"] == "optimal" for r in rows) and rows[1]["at60qp"]["status"] == "time_limit"
-    assert "at 60 QPs: optimal" in out.stdout and "at 1000 QPs: optimal 3 of 3, regret mean 0.00" in out.stdout
+    assert all(r["at1000qp"]["status"] == "optimal" for r in rows)
+    assert any(r["at10qp"]["status"] == "time_limit" for r in rows)
+    assert "at 10 QPs: optimal" in out.stdout and "at 1000 QPs: optimal 3 of 3, regret mean 0.00" in out.stdout

@@ -257,9 +257,11 @@ def test_a_budgeted_search_without_a_hint_dives_to_a_plan() -> None:
 
 
 def test_a_budget_too_small_for_the_probe_goes_to_the_search(monkeypatch: pytest.MonkeyPatch) -> None:
-    """Instance 4 of the stored c9T5w1 group: probing after 30 nodes (516 QPs, one per option with rows) does not
-    fit what is left of a 150- or a 600-QP budget; cut short it drops nothing and leaves the restarted search no QPs
-    (time_limit at 151 / 601 QPs), while the search carried on proves the optimum in 140 (bnb.PROBE_FITS)."""
+    """Instance 4 of the stored c9T5w1 group with the paper's boxes only (no airframe envelope, which makes it easy):
+    probing after 30 nodes (516 QPs, one per option with rows) does not fit what is left of a 150- or a 600-QP
+    budget; cut short it drops nothing and leaves the restarted search no QPs (time_limit at 151 / 601 QPs), while
+    the search carried on proves the optimum in 140 (bnb.PROBE_FITS)."""
+    import dataclasses
     import json
     from pathlib import Path
 
@@ -267,7 +269,7 @@ def test_a_budget_too_small_for_the_probe_goes_to_the_search(monkeypatch: pytest
     from companion.instances import problem_from_json
 
     stored = json.loads((Path(__file__).resolve().parents[1] / "data" / "search_instances.json").read_text())
-    dq = p3_disjunctive(problem_from_json(stored["c9T5w1"][4]))
+    dq = p3_disjunctive(dataclasses.replace(problem_from_json(stored["c9T5w1"][4]), envelope=None))
     assert 150 < bnb._probe_cost(dq) < 600
     for budget in (150, 600):
         res = bnb.branch_and_bound(dq, qp_limit=budget)
