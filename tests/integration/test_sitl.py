@@ -105,7 +105,9 @@ def test_sitl_flies_fig4_close_to_the_in_process_run_on_the_same_seed(tmp_path):
     sphere: pairs 16-20 m apart count, each pair twice), 1.4-3.1 m. 2026-12-18 (with the tracker, 2
     runs): in process 2.10, 0 polytope, 1.6 m; SITL 2.43-2.70 detections/step, 0.95-1.6 polytope
     interference (1.8-2.2 sphere), 1.2-1.7 m: the vehicles' lag puts agents inside each other's planned
-    keep-out more often. The bounds take the whole measured spread and no more: detections and
+    keep-out more often. 2026-12-24 (airframe envelope, substep exchange, tracker on; ten seeds of the
+    shipped file, all PX4): SITL - in process detections +0.00 +- 0.04, tracking error -15 %, interference
+    +0.07 +- 0.37 per step. The bounds take the whole measured spread and no more: detections and
     tracking must stay near the in-process run, and interference well below the 6 ordered pairs a step
     that agents sitting together would give.
     """
@@ -125,7 +127,8 @@ def test_sitl_flies_fig4_close_to_the_in_process_run_on_the_same_seed(tmp_path):
     b = json.loads((tmp_path / "sitl" / "report.json").read_text())["summary"]
     print(f"fig4 in-process vs SITL: detections/step {a['mean_detections_per_step']:.2f} vs {b['mean_detections_per_step']:.2f}, "
           f"interference {a['mean_interference_per_step']:.2f} vs {b['mean_interference_per_step']:.2f}, "
-          f"error {a['mean_tracking_error_m']:.2f} vs {b['mean_tracking_error_m']:.2f} m")
+          f"error {a['mean_tracking_error_m']:.2f} vs {b['mean_tracking_error_m']:.2f} m, "
+          f"SITL plan following {b['plan_follow_error_m']['all']}")
     assert b["steps"] >= a["steps"]  # flown to completion
     assert b["first_detection_step"] is not None and b["first_detection_step"] <= a["first_detection_step"] + 3
     assert b["mean_detections_per_step"] >= 0.4 * a["mean_detections_per_step"]
@@ -133,6 +136,9 @@ def test_sitl_flies_fig4_close_to_the_in_process_run_on_the_same_seed(tmp_path):
     assert b["polytope"]["mean_interference_per_step"] <= a["polytope"]["mean_interference_per_step"] + 2.0
     assert b["mean_interference_per_step"] <= a["mean_interference_per_step"] + 2.5
     assert b["mean_tracking_error_after_interception_m"] <= a["mean_tracking_error_after_interception_m"] + 6.0
+    # the plan tracker flies the plans (2026-12-24, ten seeds: p50 0.009-0.013 m; holding v_{t+1}: 0.54-0.65 m)
+    follow = b["plan_follow_error_m"]["all"]
+    assert follow["n"] >= 2 * b["steps"] and follow["p50"] <= 0.2, follow
 
 
 @pytest.mark.slow
