@@ -6,6 +6,7 @@ import socket
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -61,6 +62,18 @@ def test_lockstep_clock_radar_truth(tmp_path: Path) -> None:
             elif isinstance(m, schema.SimTruthEvents):
                 events.append(m)
 
+        def withhold(seconds: float, went_on: Callable[[object], bool], why: str) -> None:
+            """Answer nothing for `seconds`: what arrives meanwhile must not show the bridge going on."""
+            t0 = time.monotonic()
+            while time.monotonic() - t0 < seconds:
+                try:
+                    k2, d2 = got.get(timeout=0.1)
+                except queue.Empty:
+                    continue
+                m2 = schema.decode_from(k2, d2)
+                assert not went_on(m2), f"{why}: {m2}"
+                keep(m2)
+
         while time.monotonic() < deadline:
             try:
                 key, data = got.get(timeout=1.0)
@@ -74,15 +87,7 @@ def test_lockstep_clock_radar_truth(tmp_path: Path) -> None:
                 if (msg.step, msg.substep) == (3, 4) and not tick_held:
                     # inside the step too: no further substep and no next step until this one is answered
                     tick_held = True
-                    t0 = time.monotonic()
-                    while time.monotonic() - t0 < 0.5:
-                        try:
-                            k2, d2 = got.get(timeout=0.1)
-                        except queue.Empty:
-                            continue
-                        m2 = schema.decode_from(k2, d2)
-                        assert not isinstance(m2, (schema.SimTick, schema.SimClock)), f"bridge went on: {m2}"
-                        keep(m2)
+                    withhold(0.5, lambda m2: isinstance(m2, (schema.SimTick, schema.SimClock)), "bridge went on")
                 done = schema.StepDone(sender="1", step=msg.step, substep=msg.substep, time_pertaining=msg.sim_time_s,
                                        time_sent=msg.sim_time_s)
                 session.put(keys.step_done(MISSION, 1), schema.encode(done))
@@ -95,15 +100,7 @@ def test_lockstep_clock_radar_truth(tmp_path: Path) -> None:
                 if msg.step == 2 and not held_once:
                     # lock-step: nothing advances while this companion has not reported step 2
                     held_once = True
-                    t0 = time.monotonic()
-                    while time.monotonic() - t0 < 1.0:
-                        try:
-                            k2, d2 = got.get(timeout=0.1)
-                        except queue.Empty:
-                            continue
-                        m2 = schema.decode_from(k2, d2)
-                        assert getattr(m2, "step", 2) <= 2, "bridge advanced without step_done"
-                        keep(m2)
+                    withhold(1.0, lambda m2: getattr(m2, "step", 2) > 2, "bridge advanced without step_done")
                 done = schema.StepDone(sender="1", step=msg.step, time_pertaining=msg.sim_time_s,
                                        time_sent=msg.sim_time_s, duration_s=0.01)
                 session.put(keys.step_done(MISSION, 1), schema.encode(done))
