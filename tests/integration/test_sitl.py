@@ -303,7 +303,11 @@ def test_land_on_cmd_all_lands_every_vehicle_and_ctrl_c_cleans_up(tmp_path):
         assert len(modes) == 3 and all(z < 0.5 for _, z in modes.values()), modes
         assert all(m in ("LAND", "HOLD", "RTL") or "LAND" in m for m, _ in modes.values()), modes
         os.killpg(proc.pid, signal.SIGINT)  # Ctrl-C
-        proc.communicate(timeout=60)
+        t_int = time.monotonic()
+        # the parts stop and the report is built from the recording: 2.5-3 s here when quiet, over 60 s once at load
+        # 14-21 on two cores (the figures' CPU); what is checked is that it ends and leaves nothing behind
+        proc.communicate(timeout=180)
+        print(f"exit {time.monotonic() - t_int:.1f} s after Ctrl-C")
     finally:
         sub.undeclare()
         session.close()
