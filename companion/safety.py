@@ -21,9 +21,13 @@ and win over them.
 """
 from __future__ import annotations
 
+import bisect
 import enum
+import math
+import struct
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -78,27 +82,46 @@ class SafetyLimits:
 
 @dataclass(frozen=True)
 class PeerTrack:
-    """A peer's expected positions over time (mission clock, s; ENU, m): its latest plan as a polyline."""
+    """A peer's expected positions over time (mission clock, s; ENU, m): its latest plan as a polyline.
+
+    Immutable: the arrays are read-only copies, and the points, the segment velocities and the first and
+    last times are also kept as plain floats (`at` runs at every setpoint for every peer; on 3-vectors
+    Python floats cost a fraction of numpy's per-call overhead, with the same IEEE operations in the same
+    order, so the same bits)."""
 
     agent_id: int
     times_s: Array  # (K,), increasing
     positions_enu_m: Array  # (K, 3)
+    start_s: float = field(init=False, repr=False, compare=False)  # times_s[0]
+    end_s: float = field(init=False, repr=False, compare=False)  # times_s[-1]
+    _t: tuple[float, ...] = field(init=False, repr=False, compare=False)
+    _p: tuple[tuple[float, float, float], ...] = field(init=False, repr=False, compare=False)
+    _v: tuple[tuple[float, float, float], ...] = field(init=False, repr=False, compare=False)  # segment k's velocity
 
     def __post_init__(self) -> None:
-        t, p = np.asarray(self.times_s, float), np.asarray(self.positions_enu_m, float)
-        if t.ndim != 1 or t.size < 1 or p.shape != (t.size, 3) or not (np.all(np.isfinite(t)) and np.all(np.isfinite(p))):
+        t, p = np.array(self.times_s, float), np.array(self.positions_enu_m, float)
+        tl = tuple(t.tolist()) if t.ndim == 1 else ()
+        pl = tuple(tuple(r) for r in p.tolist()) if p.shape == (t.size, 3) else ()
+        if not tl or not pl or not (all(map(math.isfinite, tl)) and all(math.isfinite(x) for r in pl for x in r)):
             raise ValueError(f"peer {self.agent_id}: times_s (K,) and positions_enu_m (K, 3) must be finite")
-        if np.any(np.diff(t) <= 0):
+        if any(t1 - t0 <= 0 for t0, t1 in zip(tl, tl[1:])):
             raise ValueError(f"peer {self.agent_id}: times_s must increase")
+        t.flags.writeable = p.flags.writeable = False
+        # (p[k+1] - p[k]) / (t[k+1] - t[k]) elementwise, as numpy computes it on the rows
+        vl = tuple(tuple((b - a) / (t1 - t0) for a, b in zip(pa, pb))
+                   for t0, t1, pa, pb in zip(tl, tl[1:], pl, pl[1:]))
+        for k, val in (("times_s", t), ("positions_enu_m", p), ("start_s", tl[0]), ("end_s", tl[-1]),
+                       ("_t", tl), ("_p", pl), ("_v", vl)):
+            object.__setattr__(self, k, val)
 
     def at(self, now: float) -> tuple[Array, Array]:
         """(position, velocity) at `now`: interpolated; held (velocity 0) before the first and after the last point."""
-        t, p = np.asarray(self.times_s, float), np.asarray(self.positions_enu_m, float)
-        if t.size == 1 or now <= t[0] or now >= t[-1]:
-            return (p[0] if now <= t[0] else p[-1]).copy(), np.zeros(3)
-        k = int(np.searchsorted(t, now, side="right")) - 1
-        v = (p[k + 1] - p[k]) / (t[k + 1] - t[k])
-        return p[k] + v * (now - t[k]), v
+        t, p = self._t, self._p
+        if len(t) == 1 or now <= t[0] or now >= t[-1]:
+            return np.array(p[0] if now <= t[0] else p[-1]), np.zeros(3)
+        k = bisect.bisect_right(t, now) - 1  # = searchsorted(t, now, side="right") - 1
+        (x, y, z), v, dt = p[k], self._v[k], now - t[k]
+        return np.array((x + v[0] * dt, y + v[1] * dt, z + v[2] * dt)), np.array(v)
 
 
 def track_of_state(agent_id: int, t_s: float, position_enu_m: Array, velocity_enu_m_s: Array, horizon_s: float) -> PeerTrack:
@@ -175,6 +198,9 @@ class SafetySupervisor:
     _peers: dict[int, PeerTrack] = field(default_factory=dict)
     _peer_states: dict[int, PeerTrack] = field(default_factory=dict)
     _peer_acted: dict[int, float] = field(default_factory=dict)  # agent -> last time it limited a setpoint
+    #: the last `constrain_peers` call: (limits, key of its inputs, the peer tracks it used, its result)
+    _memo: tuple[Any, ...] | None = field(default=None, repr=False, compare=False)
+    _fence: tuple[Any, ...] | None = field(default=None, repr=False, compare=False)  # (limits, lo, hi, keep-outs)
 
     # -- operator ---------------------------------------------------------------
     def command(self, name: str, now: float) -> tuple[bool, str]:
@@ -204,7 +230,7 @@ class SafetySupervisor:
         for store, tracks in ((self._peers, x.peers), (self._peer_states, x.peer_states)):
             for tr in tracks:
                 held = store.get(tr.agent_id)
-                if held is None or tr.times_s[0] >= held.times_s[0]:
+                if held is not tr and (held is None or tr.start_s >= held.start_s):
                     store[tr.agent_id] = tr
         new_mode, reason = self._select_mode(x)
         events = self._transition(new_mode, reason, x.now)
@@ -277,8 +303,8 @@ class SafetySupervisor:
     def _peer_tracks(self, now: float) -> dict[int, PeerTrack]:
         """Per peer: its reported state when fresh, else its plan when not too old."""
         lim = self.limits
-        out = {i: tr for i, tr in self._peers.items() if now - float(tr.times_s[-1]) <= lim.peer_max_age_s}
-        out.update({i: tr for i, tr in self._peer_states.items() if now - float(tr.times_s[0]) <= lim.peer_state_max_age_s})
+        out = {i: tr for i, tr in self._peers.items() if now - tr.end_s <= lim.peer_max_age_s}
+        out.update({i: tr for i, tr in self._peer_states.items() if now - tr.start_s <= lim.peer_state_max_age_s})
         return out
 
     # -- geometry ---------------------------------------------------------------------
@@ -289,27 +315,49 @@ class SafetySupervisor:
         return v, clamped
 
     def constrain_peers(self, position: Array, velocity: Array, now: float | None) -> tuple[Array, bool, dict[int, float]]:
-        """`constrain`, also returning {peer: distance} of the peers that limited the setpoint."""
+        """`constrain`, also returning {peer: distance} of the peers that limited the setpoint.
+
+        A pure function of (position, velocity, now, the peer tracks in force at `now`, the limits); the
+        setpoint stream asks it again with the same inputs at every tick while a lock-step team works
+        (simulated time and the vehicle stand still), so the last call's result is kept and returned again
+        when every input is bitwise the same and the tracks are the same objects."""
         lim = self.limits
         p = np.asarray(position, float)
         raw = np.asarray(velocity, float)
-        v = np.clip(np.nan_to_num(raw, nan=0.0, posinf=0.0, neginf=0.0), -lim.v_max_m_s, lim.v_max_m_s)
+        tracks = sorted(self._peer_tracks(now).items()) if now is not None and lim.min_separation_m > 0 else []
+        key = (p.shape, p.tobytes(), raw.shape, raw.tobytes(), None if now is None else struct.pack("<d", now),
+               tuple((i, id(tr)) for i, tr in tracks))
+        m = self._memo
+        if m is not None and m[0] is lim and m[1] == key:  # m[2] holds the tracks: their ids are not reused
+            v, clamped, limited = m[3]
+            return v.copy(), clamped, dict(limited)
+        v = np.clip(np.where(np.isfinite(raw), raw, 0.0), -lim.v_max_m_s, lim.v_max_m_s)  # NaN, ±inf -> 0
         limited: dict[int, float] = {}
-        if now is not None and lim.min_separation_m > 0:
-            peers = [(i, *tr.at(now)) for i, tr in sorted(self._peer_tracks(now).items())]
+        if tracks:
+            peers = [(i, *tr.at(now)) for i, tr in tracks]  # type: ignore[arg-type]
             v, limited = separate(p, v, peers, lim.min_separation_m, lim.peer_margin_m, lim.lookahead_s,
                                   lim.peer_open_m_s, lim.v_max_m_s)
-        lo = np.array(lim.geofence_min_enu_m, float) + lim.fence_margin_m
-        hi = np.array(lim.geofence_max_enu_m, float) - lim.fence_margin_m
-        lo[2] = max(lo[2], lim.min_altitude_m)
+        lo, hi, boxes = self._fence_of(lim)
         T = lim.lookahead_s
         # per axis, the position after the look-ahead stays in [lo, hi]; outside already, this
         # turns into a return inside at (distance / T), capped by the speed limit below
         v = np.clip(v, (lo - p) / T, (hi - p) / T)
         v = np.clip(v, -lim.v_max_m_s, lim.v_max_m_s)
-        for bmin, bmax in lim.keepouts:
-            v = _avoid_box(p, v, np.array(bmin, float), np.array(bmax, float), T, lim.v_max_m_s)
-        return v, not np.array_equal(v, raw), limited
+        for bmin, bmax in boxes:
+            v = _avoid_box(p, v, bmin, bmax, T, lim.v_max_m_s)
+        clamped = not np.array_equal(v, raw)
+        self._memo = (lim, key, tracks, (v.copy(), clamped, dict(limited)))
+        return v, clamped, limited
+
+    def _fence_of(self, lim: SafetyLimits) -> tuple[Array, Array, list[tuple[Array, Array]]]:
+        """The fence shrunk by its margin (floor: the minimum altitude) and the keep-out boxes, as arrays, per limits."""
+        f = self._fence
+        if f is None or f[0] is not lim:
+            lo = np.array(lim.geofence_min_enu_m, float) + lim.fence_margin_m
+            hi = np.array(lim.geofence_max_enu_m, float) - lim.fence_margin_m
+            lo[2] = max(lo[2], lim.min_altitude_m)
+            f = self._fence = (lim, lo, hi, [(np.array(a, float), np.array(b, float)) for a, b in lim.keepouts])
+        return f[1], f[2], f[3]
 
 
 def separate(p: Array, v: Array, peers: Sequence[tuple[int, Array, Array]], d_min: float, margin: float, T: float,
@@ -318,18 +366,23 @@ def separate(p: Array, v: Array, peers: Sequence[tuple[int, Array, Array]], d_mi
     motion over [0, T] comes within d_min + margin; inside d_min, open the distance at `open_m_s`.
 
     n = (p − q)/‖p − q‖; the relative rate along n, (v − w)·n, is raised to 0 (to `open_m_s` inside d_min).
-    Two passes over the peers, so a correction for one does not silently close on another already handled.
-    Returns (v, {peer: distance} of the peers that changed it)."""
+    Two passes over the peers, so a correction for one does not silently close on another already handled;
+    a first pass that changes nothing leaves nothing for the second. Returns (v, {peer: distance} of the
+    peers that changed it). ‖x‖ is √(x·x), as `np.linalg.norm` computes it for a vector."""
     v = np.asarray(v, float).copy()
     limited: dict[int, float] = {}
+    geo = []
+    for i, q, w in peers:
+        r = p - q
+        geo.append((i, r, math.sqrt(float(r.dot(r))), w))
     for _ in range(2):
-        for i, q, w in peers:
-            r = p - q
-            dist = float(np.linalg.norm(r))
+        changed = False
+        for i, r, dist, w in geo:
             rel = v - w
             rr = float(rel @ rel)
             tau = 0.0 if rr < 1e-12 else min(T, max(0.0, -float(r @ rel) / rr))
-            if float(np.linalg.norm(r + rel * tau)) >= d_min + margin and dist >= d_min:
+            c = r + rel * tau
+            if math.sqrt(float(c.dot(c))) >= d_min + margin and dist >= d_min:
                 continue
             n = r / dist if dist > 1e-6 else np.array([0.0, 0.0, 1.0])
             need = open_m_s if dist < d_min else 0.0
@@ -338,6 +391,9 @@ def separate(p: Array, v: Array, peers: Sequence[tuple[int, Array, Array]], d_mi
                 continue
             v = np.clip(v + (need - rate) * n, -v_max, v_max)
             limited[i] = dist
+            changed = True
+        if not changed:
+            break
     return v, limited
 
 

@@ -34,7 +34,7 @@ from companion.core.estimation.imm import Belief
 from companion.core.estimation.particle_filter import Covered, GaussianResetFilter
 from companion.core.planning.p3 import Weights
 from companion.mission import AgentConfigIn, MissionIn
-from companion.safety import SafetyDecision, SafetyInputs, SafetySupervisor, track_of_plan, track_of_state
+from companion.safety import PeerTrack, SafetyDecision, SafetyInputs, SafetySupervisor, track_of_plan, track_of_state
 from companion.slots import Slot, constant_velocity_plan, predicted_plan, schedule
 from companion.sensing import field_radar
 from companion.sensing.field_radar import FieldRadarState
@@ -145,6 +145,10 @@ class StepMachine:
         self.my_controls: Array | None = None  # the last solved plan's controls (warm start of the next solve)
         self.solver_failed = False
         self.peer_states: dict[int, schema.Status] = {}  # the newest status with a position of each peer
+        # each peer's plan and status as the supervisor's track, built once per message (the messages are
+        # immutable; the entry holds the message, so its identity is the key): peer -> (message, param, track)
+        self._plan_tracks: dict[int, tuple[schema.Plan, float, PeerTrack]] = {}
+        self._state_tracks: dict[int, tuple[schema.Status, float, PeerTrack]] = {}
         self.last_tick: int | None = None  # newest step ticked
         self.last_step: int | None = None  # newest step finished
         self._radar_latest: tuple[schema.SimRadar, float] | None = None  # radar_per_step False: report, arrival
@@ -215,12 +219,37 @@ class StepMachine:
             now=now, position_enu_m=position_enu_m, plan_velocity_enu_m_s=plan_v, plan_time=self.my_plan_time,
             estimate_time=self.fused_time, last_peer_message_time=self.last_peer_time,
             expects_peers=bool(self.live) or self.last_peer_time is not None, last_heartbeat_time=heartbeat_time,
-            solver_failed=self.solver_failed,
-            peers=tuple(track_of_plan(i, p.time_pertaining, self.dt, p.positions_enu, p.velocities_enu)  # type: ignore[arg-type]
-                        for i, p in sorted(self.store.last_plan.items())),
-            peer_states=tuple(track_of_state(i, st.time_pertaining, st.position_enu, st.velocity_enu,  # type: ignore[arg-type]
-                                             self.safety.limits.lookahead_s)
-                              for i, st in sorted(self.peer_states.items()))))
+            solver_failed=self.solver_failed, peers=self._peer_tracks(), peer_states=self._peer_state_tracks()))
+
+    def _peer_tracks(self) -> tuple[PeerTrack, ...]:
+        """The peers' newest plans as tracks (`safety.track_of_plan`), by agent id; rebuilt only for a plan
+        that is not the one the held track was built from (or when Δt changed)."""
+        cache, dt, out = self._plan_tracks, self.dt, []
+        for i, p in sorted(self.store.last_plan.items()):
+            c = cache.get(i)
+            if c is None or c[0] is not p or c[1] != dt:
+                c = cache[i] = (p, dt, track_of_plan(i, p.time_pertaining, dt, p.positions_enu,  # type: ignore[arg-type]
+                                                     p.velocities_enu))  # type: ignore[arg-type]
+            out.append(c[2])
+        if len(cache) > len(out):  # a peer whose plan was dropped (a conflict): forget its track
+            for i in [i for i in cache if i not in self.store.last_plan]:
+                del cache[i]
+        return tuple(out)
+
+    def _peer_state_tracks(self) -> tuple[PeerTrack, ...]:
+        """The peers' newest statuses as tracks (`safety.track_of_state` over the look-ahead), by agent id;
+        rebuilt only for a status that is not the one the held track was built from."""
+        cache, horizon, out = self._state_tracks, self.safety.limits.lookahead_s, []
+        for i, st in sorted(self.peer_states.items()):
+            c = cache.get(i)
+            if c is None or c[0] is not st or c[1] != horizon:
+                c = cache[i] = (st, horizon, track_of_state(i, st.time_pertaining, st.position_enu,  # type: ignore[arg-type]
+                                                            st.velocity_enu, horizon))  # type: ignore[arg-type]
+            out.append(c[2])
+        if len(cache) > len(out):
+            for i in [i for i in cache if i not in self.peer_states]:
+                del cache[i]
+        return tuple(out)
 
     def observe_status(self, st: schema.Status) -> str | None:
         """A peer's status: its reported position for the safety supervisor; why not, or None when kept."""
