@@ -307,3 +307,48 @@ def test_a_track_is_read_only_and_validated_as_before() -> None:
                        ([1.0, 2.0], [[0, 0, 0], [0, np.inf, 0]]), ([[1.0, 2.0]], np.zeros((2, 3)))):
         with pytest.raises(ValueError):
             PeerTrack(2, np.array(times, float), np.array(pos, float))
+
+
+# ------------------------------------------------------------------ the micro-benchmark (docs/planner.md)
+def bench(calls: int, moving: bool, seed: int = 0) -> Array:
+    """µs of thread CPU per `supervise` call: agent 1 among 8 peers (plans T = 5 and statuses, one of them 5 m
+    away, so every setpoint is limited), new plans and statuses every 20 calls (a step of 1 s at 20 Hz); moving:
+    time and position advance at each call (the substeps), else they stand (a lock-step team at work)."""
+    import time
+
+    rng = np.random.default_rng(seed)
+    sm = StepMachine(StepConfig(1), mission(), np.random.default_rng(1))
+    sm.safety.command("engage", 0.0)
+    centres = {p: CENTRE + 25 * np.array([np.cos(p), np.sin(p), 0]) for p in range(2, 10)}
+    me = CENTRE + 25 * np.array([np.cos(6.2), np.sin(6.2), 0])
+    cpu, step = [], 0
+    for k in range(calls):
+        if k % 20 == 0:
+            step += 1
+            for p, c in centres.items():
+                sm.store.last_plan[p] = plan_msg(p, step, float(step), c + rng.normal(0, 0.3, 3), np.array([1.0, 0.5, 0]))
+                sm.peer_states[p] = status_msg(p, float(step), c, np.array([1.0, 0.5, 0]))
+            sm.my_plan = plan_msg(1, step, float(step), me, np.array([1.0, 0.5, 0]))
+            sm.my_plan_time = sm.fused_time = sm.last_peer_time = float(step)
+        now = step + (0.05 * (k % 20) if moving else 0.0)
+        pos = me + (np.array([0.05, 0.0, 0.0]) * (k % 20) if moving else 0.0)
+        t0 = time.thread_time()
+        d = sm.supervise(now, pos, now, np.array([1.0, 0.5, 0.0]))
+        cpu.append(time.thread_time() - t0)
+        assert d.mode is Mode.TRACKING and d.limited_by
+    return np.asarray(cpu) * 1e6
+
+
+if __name__ == "__main__":  # python tests/unit/test_supervise_cache.py (PYTHONPATH: the tree to measure)
+    import logging
+
+    import companion.safety
+
+    logging.disable(logging.INFO)
+    print("tree:", companion.safety.__file__)
+    bench(200, True)
+    for moving in (True, False):
+        for rep in range(3):
+            c = bench(1000, moving, rep)
+            print(f"{'moving' if moving else 'standing'} {rep}: mean {c.mean():.1f} µs/call, p50 {np.median(c):.1f}, "
+                  f"p99 {np.percentile(c, 99):.1f}")
