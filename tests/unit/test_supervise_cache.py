@@ -298,6 +298,31 @@ def test_separation_is_numpys_to_the_bit() -> None:
     assert hits > 200
 
 
+def test_constrain_is_the_plain_ones_for_any_setpoint() -> None:
+    """Non-finite, oversized and ordinary setpoints, near the fence, the floor, a keep-out and the peers."""
+    rng = np.random.default_rng(3)
+    limits = mission().safety_limits()
+    s, ref = SafetySupervisor(limits), ReferenceSupervisor(limits)
+    tracks = tuple(PeerTrack(i, np.array([0.0, 4.0]), CENTRE + rng.uniform(-8, 8, (2, 3))) for i in range(2, 7))
+    for sup in (s, ref):
+        sup.update(SafetyInputs(now=0.0, position_enu_m=CENTRE, plan_velocity_enu_m_s=None, plan_time=None,
+                                estimate_time=None, last_peer_message_time=None, expects_peers=False,
+                                last_heartbeat_time=None, peers=tracks))
+    limited = clamped = 0
+    for k in range(1500):
+        p = np.array(rng.choice([CENTRE + rng.uniform(-10, 10, 3), rng.uniform(-5, 305, 3),
+                                 np.array([158.0, 143.0, 30.0]) + rng.normal(0, 3, 3)]))
+        v = rng.normal(0, 15, 3)
+        v[rng.uniform(size=3) < 0.1] = rng.choice([np.nan, np.inf, -np.inf])
+        now = None if k % 10 == 0 else float(rng.uniform(-1, 6))
+        for _ in range(2):  # the second call is answered from the memo
+            a, b = s.constrain_peers(p, v, now), ref.constrain_peers(p, v, now)
+            assert a[0].tobytes() == b[0].tobytes() and a[1:] == b[1:], (k, p, v, now)
+        limited += bool(b[2])
+        clamped += b[1]
+    assert limited > 100 and clamped > 1000
+
+
 def test_a_track_is_read_only_and_validated_as_before() -> None:
     tr = track_of_plan(2, 4.0, 1.0, np.zeros((3, 3)), np.ones((3, 3)))
     with pytest.raises(ValueError):
