@@ -197,6 +197,8 @@ class FlightTracker:
         self.exchange_s: float | None = None  # lock-step: the bridge's setpoint period inside a step
         self._plans = 0  # plans adopted: the lock-step cache's key
         self._cache: tuple[tuple[Any, ...], Setpoint | None] | None = None
+        self._building: tuple[str, Future[tuple[PlanTracker, float]]] | None = None  # threaded: the build under way
+        self._pending: tuple[Any, ...] | None = None  # threaded: the last plan adopted while the build ran
 
     @property
     def held(self) -> bool:
@@ -220,10 +222,44 @@ class FlightTracker:
         return tsp, time.thread_time() - c0
 
     def _build(self, flavour: str) -> PlanTracker | None:
+        """The tracker for `flavour`, built once. Threaded, the build (CasADi's QP and a first solve, 0.1–0.4 s)
+        runs on the tracker's thread, so the stream never stands still for it: None (hold) until it is done."""
         if not self.cfg.enabled:
             return None
         if self._built_for == flavour:
             return self.tracker
+        if not self.threaded:
+            self._install(flavour, *self._make(flavour))
+            return self.tracker
+        if self._building is None or self._building[0] != flavour:
+            self._building = (flavour, self._submit(self._make, flavour))
+        fut = self._building[1]
+        if not fut.done():
+            return None
+        self._building = None
+        try:
+            made = fut.result()
+        except Exception as exc:  # noqa: BLE001 - a tracker that cannot be built leaves the hold stream
+            self.cfg = self.cfg.model_copy(update={"enabled": False})
+            self.event("error", f"plan tracker ({flavour}) not built: {type(exc).__name__}: {exc}"[:300],
+                       severity="warning")
+            return None
+        self._install(flavour, *made)
+        if self._pending is not None:  # the plan adopted while it was being built
+            self._submit(self.tracker.adopt, *self._pending)
+            self._pending = None
+        return self.tracker
+
+    def _install(self, flavour: str, tracker: PlanTracker, took_s: float) -> None:
+        self.tracker, self._built_for = tracker, flavour
+        tau, a_max = self.cfg.loop(flavour)
+        why = tracker.unavailable
+        self.event("info" if why is None else "error",
+                   f"plan tracker ({flavour}: tau {tau} s, a_max {a_max} m/s2) "
+                   + (f"built in {took_s:.2f} s" if why is None else f"unavailable: {why}"),
+                   severity="info" if why is None else "warning")
+
+    def _make(self, flavour: str) -> tuple[PlanTracker, float]:
         from companion.tracking.mpc import LoopModel, MpcWeights
         from companion.tracking.tracker import TrackerConfig, TrackerLimits
 
@@ -244,17 +280,10 @@ class FlightTracker:
         loop = LoopModel(tau_s=tau, a_max_m_s2=a_max) if env is None else \
             LoopModel(tau_s=tau, a_max_m_s2=a_max, v_max_h_m_s=env.v_max_h, v_max_up_m_s=env.v_max_up,
                       v_max_down_m_s=env.v_max_down, a_vertical_share=env.a_z_share, sides=env.sides)
-        self.tracker = PlanTracker(TrackerConfig(model=loop,
-                                                 budget_s=budget, weights=weights,
-                                                 agent_model=self.agent_model, **stages),  # type: ignore[arg-type]
-                                   TrackerLimits.from_safety(self.safety_limits))
-        self._built_for = flavour
-        why = self.tracker.unavailable
-        self.event("info" if why is None else "error",
-                   f"plan tracker ({flavour}: tau {tau} s, a_max {a_max} m/s2) "
-                   + (f"built in {time.monotonic() - w0:.2f} s" if why is None else f"unavailable: {why}"),
-                   severity="info" if why is None else "warning")
-        return self.tracker
+        tracker = PlanTracker(TrackerConfig(model=loop, budget_s=budget, weights=weights,
+                                            agent_model=self.agent_model, **stages),  # type: ignore[arg-type]
+                              TrackerLimits.from_safety(self.safety_limits))
+        return tracker, time.monotonic() - w0
 
     def adopt(self, a: Adopt, flavour: str | None) -> None:
         plan = a.plan
@@ -268,6 +297,13 @@ class FlightTracker:
         self._last_plan = (t, positions)
         self._plans += 1
         tr = self._build(flavour) if flavour is not None else None
+        if tr is None and self._building is not None:  # adopted once the build on the tracker's thread is done
+            velocities = np.asarray(plan.velocities_enu, float)
+            try:
+                PlanProfile.from_plan(t, self.dt_s, state, positions, velocities, self.agent_model)
+                self._pending = (t, self.dt_s, state, positions, velocities)
+            except ValueError:
+                self._pending = None
         if tr is not None:
             velocities = np.asarray(plan.velocities_enu, float)
             try:

@@ -327,8 +327,16 @@ def test_flight_tracker_in_real_time_solves_on_its_own_thread_in_order() -> None
         return original(tr, now, x)
 
     ft._solve = spy  # type: ignore[method-assign]
-    ft.adopt(Adopt(0, plan, None, x0), "px4")
-    assert ft.setpoint(0.0, "px4", x0, 0.0) is None  # the first solve has not finished: the plan's next velocity
+    built_on: set[str] = set()
+    make = ft._make
+
+    def make_spy(flavour: str) -> tuple[PlanTracker, float]:
+        built_on.add(threading.current_thread().name)
+        return make(flavour)
+
+    ft._make = make_spy  # type: ignore[method-assign]
+    ft.adopt(Adopt(0, plan, None, x0), "px4")  # the build (CasADi, 0.1-0.4 s) starts on the thread, the plan waits
+    assert ft.setpoint(0.0, "px4", x0, 0.0) is None  # neither the build nor a solve is done: the plan's next velocity
     sp = None
     for n in range(1, 200):
         time.sleep(0.005)
@@ -337,6 +345,7 @@ def test_flight_tracker_in_real_time_solves_on_its_own_thread_in_order() -> None
             break
     assert sp is not None and sp.source == "mpc", sp
     assert threads and all(t.startswith("plan-tracker") for t in threads)
+    assert built_on and all(t.startswith("plan-tracker") for t in built_on)  # the stream never stood for the build
     assert ft.setpoint(1.0, "px4", x0, 0.0) is None  # newest finished solve too old for this tick
     assert ft.take_log()["tracker_sources"]["mpc"] >= 1
 
