@@ -47,9 +47,11 @@ def _valid_of_each(step: int) -> list[tuple[str, str, schema._Message]]:
         ("agent/2/plan", "companion", valid_plan("2", step)),
         ("sim/clock", "companion", schema.SimClock(**_base("bridge"), step=step, sim_time_s=float(step), dt_s=1.0,
                                                    mode="lockstep")),
+        ("sim/tick", "companion", schema.SimTick(**_base("bridge"), step=step, substep=1, sim_time_s=step + 0.1)),
         ("sim/radar/1", "companion", schema.SimRadar(**_base("bridge"), agent_id=1, step=step, detected=True,
                                                      measurement=(10.0, 0.1, 1.5))),
         ("sim/step_done/1", "bridge", schema.StepDone(**_base("1"), step=step, duration_s=0.1)),
+        ("sim/step_done/1", "bridge", schema.StepDone(**_base("1"), step=step, substep=3, setpoints_sent=7)),
         ("sim/fault/1", "bridge", schema.SimFault(**_base("harness"), agent_id=1, heartbeat=False)),
     ]
 
