@@ -30,8 +30,9 @@ def test_a_companion_whose_log_disk_is_full_keeps_flying(tmp_path: Path) -> None
     with running_team(tmp_path, scenario_text("diskfull", 2, 22500, 29500, insecure=False), agent_edit=edit) as team:
         team.wait(lambda: 1 in team.status and team.status[1].log_write_errors >= 3 and team.step() >= 8, 200,
                   "agent 1 flying with failing log writes")
-        team.wait(lambda: team.status[1].mode == "tracking" and team.status[1].log_write_errors >= 5, 120,
-                  "agent 1 tracking on")
+        # its own step count (its status, sent at its own rate, may lag the bridge's clock by a step)
+        team.wait(lambda: team.status[1].mode == "tracking" and team.status[1].log_write_errors >= 5
+                  and (team.status[1].last_step or 0) + 1 >= 8, 120, "agent 1 tracking on, 8 steps done")
         st = team.status[1]
         events = [e for _, e in team.events if e.sender == "1" and e.text.startswith("log write failed")]
         # the agent's own count (its status), not the step_done messages this test's late-joining observer saw
