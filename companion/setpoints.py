@@ -264,12 +264,11 @@ class FlightTracker:
         from companion.tracking.tracker import TrackerConfig, TrackerLimits
 
         tau, a_max = self.cfg.loop(flavour)
-        # lock-step: the bridge flies a whole step on the setpoint it has, so plan commands held per step
         weights = MpcWeights(velocity=self.cfg.velocity_weight)
-        # and simulated time stands while a solve runs, so its wall time costs nothing there: a budget of 1 s only
-        # catches a hung solve (the wall budget made lock-step runs differ by which solves the machine's load delayed)
+        # lock-step: simulated time stands while a solve runs, so its wall time costs nothing there: a budget of 1 s
+        # only catches a hung solve (the wall budget made lock-step runs differ by which solves the load delayed)
         stages: dict[str, Any] = {}
-        if self.held:
+        if self.held:  # the bridge flies a whole step on the setpoint it has: commands held per step
             stages = dict(horizon=3, stage_s=self.dt_s, held_stages=True, knot_decay=0.01)
         elif self.lockstep and self.exchange_s is not None:  # the real-time MPC on the substeps' stages
             stages = dict(horizon=max(1, math.ceil(1.5 / self.exchange_s - 1e-9)), stage_s=self.exchange_s,
@@ -297,28 +296,28 @@ class FlightTracker:
         self._last_plan = (t, positions)
         self._plans += 1
         tr = self._build(flavour) if flavour is not None else None
-        if tr is None and self._building is not None:  # adopted once the build on the tracker's thread is done
-            velocities = np.asarray(plan.velocities_enu, float)
-            try:
-                PlanProfile.from_plan(t, self.dt_s, state, positions, velocities, self.agent_model)
-                self._pending = (t, self.dt_s, state, positions, velocities)
-            except ValueError:
-                self._pending = None
-        if tr is not None:
-            velocities = np.asarray(plan.velocities_enu, float)
-            try:
-                if self.threaded:  # checked here, adopted in order on the tracker's thread
-                    PlanProfile.from_plan(t, self.dt_s, state, positions, velocities, self.agent_model)
-                    self._submit(tr.adopt, t, self.dt_s, state, positions, velocities)
-                else:
-                    tr.adopt(t, self.dt_s, state, positions, velocities)
-            except ValueError as exc:  # the stream holds the plan's next velocity until the next plan
-                if self.threaded:
-                    self._submit(tr.drop)
-                    self._latest = None
-                else:
-                    tr.drop()
-                self.event("error", f"plan tracker: plan of step {a.step} not adopted: {exc}", severity="warning")
+        args = (t, self.dt_s, state, positions, np.asarray(plan.velocities_enu, float))
+        if tr is None:
+            if self._building is not None:  # threaded: checked here, adopted once the build on its thread is done
+                try:
+                    PlanProfile.from_plan(*args, self.agent_model)
+                    self._pending = args
+                except ValueError:
+                    self._pending = None
+            return
+        try:
+            if self.threaded:  # checked here, adopted in order on the tracker's thread
+                PlanProfile.from_plan(*args, self.agent_model)
+                self._submit(tr.adopt, *args)
+            else:
+                tr.adopt(*args)
+        except ValueError as exc:  # the stream holds the plan's next velocity until the next plan
+            if self.threaded:
+                self._submit(tr.drop)
+                self._latest = None
+            else:
+                tr.drop()
+            self.event("error", f"plan tracker: plan of step {a.step} not adopted: {exc}", severity="warning")
 
     def setpoint(self, now: float, flavour: str, state: Any, position_time: float | None) -> Setpoint | None:
         """The tracker's setpoint at `now` from the last telemetry, extrapolated to `now` in real time (in
@@ -329,15 +328,16 @@ class FlightTracker:
         x = np.array(state, float)
         if not self.lockstep and position_time is not None:
             x[0:3] += min(max(0.0, now - position_time), 0.5) * x[3:6]
-        if self.lockstep:
+        if self.lockstep:  # inline, once per (plan, time, state): the wall-time ticks while time stands repeat it
             key = (self._plans, now, x.tobytes())
-            if self._cache is not None and self._cache[0] == key:
-                return self._cache[1]
+            if self._cache is None or self._cache[0] != key:
+                tsp, cpu = self._solve(tr, now, x)
+                self._count(tsp, cpu)
+                self._cache = (key, tsp)
+            return self._cache[1]
         if not self.threaded:
             tsp, cpu = self._solve(tr, now, x)
             self._count(tsp, cpu)
-            if self.lockstep:
-                self._cache = (key, tsp)
             return tsp
         fut = self._future
         if fut is not None and fut.done():
