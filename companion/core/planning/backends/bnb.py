@@ -59,9 +59,17 @@ _OK_FLAGS = (1, 2, 4)
 PARTITION = True
 #: a child's QP is solved (and its plan priced) when it is created, not when it is popped
 EAGER = True
+#: the proof's relative gap: optimal when no open node can beat the incumbent by more than this × max(1, |obj|).
+#: The node QPs are accurate to ~1e-9 relative, and near-tied plans (the 1 mm margins of the faces) differ by
+#: 1e-8..1e-7: a proof at 1e-9 could not end there (c7T10 #2: 3643 nodes at 1e-6, no end in 5 s at 1e-9)
+PROOF_GAP = 1e-6
 #: without an incumbent, dive depth first for one (at most DIVE_QPS node QPs) before the best-first search
 DIVE = True
 DIVE_QPS = 40
+#: among violated hard disjunctions, branch on the one the node's plan is deepest inside (else the first)
+DEEPEST = True
+#: after the probe, bound nodes with every option's own QP value too (`_Threshold`)
+THRESHOLD = True
 
 
 @dataclass
@@ -205,12 +213,63 @@ class _Pricer:
         # often leave the bound where it is), earlier steps first.
         self.priority = np.array([_rank(d) * 1e3 + d.step for d in D], dtype=float)
 
-    def realised(self, U: Array) -> Array:
+    def realised(self, U: Array) -> tuple[Array, Array]:
+        """(cheapest holding cost of every disjunction, its depth: how far U is from its nearest option, in the
+        rows' units — 0 when one holds)."""
         real = self.empty.copy()
+        depth = np.where(np.isfinite(self.empty), 0.0, np.inf)
         if self.starts.size:
             worst_row = np.maximum.reduceat(self.R @ U - self.rb, self.starts)
             np.minimum.at(real, self.owner, np.where(worst_row <= HOLD_TOL, self.cost, np.inf))
-        return real
+            np.minimum.at(depth, self.owner, np.maximum(worst_row, 0.0))
+        return real, depth
+
+
+class _Threshold:
+    """A node bound from every option's own QP value q_o (from `_probe`: the QP with only o's rows).
+
+    Any plan taking option o has QP value ≥ q_o (its rows include o's) and ≥ the node's QP value. So for
+    some θ ≥ both, every free disjunction takes an option with q_o ≤ θ, and the plan scores at least
+    fixed costs + min over θ of [θ + Σ_free min{cost_o : q_o ≤ θ}] — a bound that knows a detection
+    far from the node's plan costs QP value to claim, that an interference escaped through a face costs
+    one too, and that every hard disjunction must be met (θ ≥ its cheapest option's q). With every q_o
+    at the root's value it is the plain bound (QP + Σ cheapest).
+    """
+
+    def __init__(self, D: tuple[Disjunction, ...], q: list[list[float]]) -> None:
+        owner = np.array([i for i, d in enumerate(D) for _ in d.options], dtype=np.intp)
+        qv = np.array([v for row in q for v in row], dtype=float)
+        cost = np.array([o.cost for d in D for o in d.options], dtype=float)
+        order = np.argsort(qv, kind="stable")
+        self.q, self.c, self.owner = qv[order], cost[order], owner[order]
+        run = np.full(len(D), np.inf)
+        delta = np.zeros(order.size)
+        for j in range(order.size):  # the drop of its disjunction's cheapest cost when option j becomes available
+            d, c = self.owner[j], self.c[j]
+            if c < run[d]:
+                delta[j] = run[d] - c
+                run[d] = c
+        self.delta = delta
+        self.qmin = np.full(len(D), np.inf)
+        np.minimum.at(self.qmin, self.owner, self.q)
+        self.cheapest = np.array([d.cheapest for d in D])
+        self.n = len(D)
+
+    def extra(self, qp_value: float, free: Array) -> float:
+        """How far the bound is above QP + Σ_free cheapest at a node with this QP value and free disjunctions."""
+        if not free.any():
+            return 0.0
+        h = max(qp_value, float(self.qmin[free].max()))
+        fo = free[self.owner]
+        avail = fo & (self.q <= h)
+        cd = np.full(self.n, np.inf)
+        np.minimum.at(cd, self.owner[avail], self.c[avail])
+        S = float(cd[free].sum())
+        best = h + S
+        later = fo & (self.q > h) & (self.delta > 0)
+        if later.any():
+            best = min(best, float(np.min(self.q[later] + S - np.cumsum(self.delta[later]))))
+        return max(0.0, best - qp_value - float(self.cheapest[free].sum()))
 
 
 @dataclass(eq=False, slots=True)
@@ -232,7 +291,7 @@ class _Node:
 def _search(
     dq: DisjunctiveQP, time_limit: float | None, clock: Callable[[], float], abs_tol: float,
     node_limit: int | None = None, incumbent: tuple[float, Array] | None = None, qp_limit: int | None = None,
-    probe_cost: int | None = None,
+    probe_cost: int | None = None, qvals: list[list[float]] | None = None,
 ) -> BnbResult:
     """Exact best-first search; `abs_tol` (relative to max(1, |objective|)) is the proof tolerance.
 
@@ -251,7 +310,17 @@ def _search(
         return BnbResult("infeasible", None, None, None, 1, qp.calls, "root QP infeasible")
     base0 = float(pricer.cheapest.sum())
     cheapest = pricer.cheapest.tolist()
-    heap: list[_Node] = [_Node(root[1] + base0, 0, {}, (), base0, root[0], root[1], True, root[2])]
+    thr = _Threshold(D, qvals) if qvals is not None and THRESHOLD else None
+
+    def extra(qp_value: float, fixed: dict[int, int]) -> float:
+        if thr is None:
+            return 0.0
+        free = np.ones(len(D), dtype=bool)
+        if fixed:
+            free[list(fixed)] = False
+        return thr.extra(qp_value, free)
+
+    heap: list[_Node] = [_Node(root[1] + base0 + extra(root[1], {}), 0, {}, (), base0, root[0], root[1], True, root[2])]
     seq = 0
     best_val, best_U = (np.inf, None) if incumbent is None else (incumbent[0], incumbent[1])
     nodes = 0
@@ -262,7 +331,7 @@ def _search(
     def price(node: _Node) -> tuple[float, int]:
         """The node's plan value (its QP solution, each free disjunction at its cheapest holding option)
         and the disjunction to branch on (−1: every free one holds at its cheapest, a leaf)."""
-        real = pricer.realised(node.U)
+        real, depth = pricer.realised(node.U)
         free = np.ones(len(D), dtype=bool)
         if node.fixed:
             free[list(node.fixed)] = False
@@ -272,6 +341,9 @@ def _search(
         value = node.qp_value + float(real.sum())
         if not np.any(excess > 0):
             return value, -1
+        hard = free & np.isinf(real)
+        if DEEPEST and np.any(hard):  # a violated hard disjunction: the one U is deepest inside first
+            return value, int(np.argmax(np.where(hard, depth, -np.inf)))
         return value, int(np.argmax(np.where(excess > 0, excess - 1e-9 * pricer.priority, -np.inf)))
 
     def branch(node: _Node, worst: int, cut: float) -> list[_Node]:
@@ -287,11 +359,13 @@ def _search(
                 continue
             fixed = dict(node.fixed)
             fixed[worst] = k
+            bound = node.qp_value + base + extra(node.qp_value, fixed)
+            if bound >= cut:
+                continue
             if not qp.has_rows((worst, k)):
-                children.append(_Node(node.qp_value + base, -seq, fixed, node.rows, base, node.U, node.qp_value, True,
-                                      node.dual))
+                children.append(_Node(bound, -seq, fixed, node.rows, base, node.U, node.qp_value, True, node.dual))
             else:
-                children.append(_Node(node.qp_value + base, -seq, fixed, node.rows + ((worst, k),), base,
+                children.append(_Node(bound, -seq, fixed, node.rows + ((worst, k),), base,
                                       node.U, node.qp_value, False, node.dual))
         return children
 
@@ -311,7 +385,7 @@ def _search(
         if sol is None:
             return False
         node.U, node.qp_value, node.dual = sol
-        node.bound = sol[1] + node.base
+        node.bound = sol[1] + node.base + extra(sol[1], node.fixed)
         node.evaluated = True
         return True
 
@@ -428,7 +502,8 @@ PROBE_FITS = True
 MAX_OPEN_NODES = 200_000  # a queue this long (~100 MB) ends the search like a deadline
 
 
-def _probe(dq: DisjunctiveQP, incumbent: float, abs_tol: float, qp_limit: int | None = None) -> tuple[DisjunctiveQP, int]:
+def _probe(dq: DisjunctiveQP, incumbent: float, abs_tol: float,
+           qp_limit: int | None = None) -> tuple[DisjunctiveQP, int, list[list[float]]]:
     """Drop every option that cannot lead below the incumbent (probing, exact).
 
     Any plan taking option o of disjunction i scores at least QP(o's rows) +
@@ -436,30 +511,41 @@ def _probe(dq: DisjunctiveQP, incumbent: float, abs_tol: float, qp_limit: int | 
     the others. When that is no better than the incumbent, no improving plan
     takes o, so o goes; a disjunction keeps at least its cost-only options.
     Past `qp_limit` QPs the remaining options are kept unprobed (still exact).
+
+    Also returns each kept option's QP value q_o (the root's for an option without rows or left
+    unprobed: a lower bound all the same), the search's `_Threshold` bound.
     """
     qp = _QP(dq)
     base0 = sum(d.cheapest for d in dq.disjunctions)
     cut = incumbent - abs_tol * max(1.0, abs(incumbent))
+    root = qp.solve(())
+    q_root = -np.inf if root is None else root[1]
     out: list[Disjunction] = []
+    qvals: list[list[float]] = []
     for i, d in enumerate(dq.disjunctions):
-        keep = []
+        keep, qs = [], []
         for k, o in enumerate(d.options):
             bound = base0 - d.cheapest + o.cost
             if o.b.size and qp_limit is not None and qp.calls >= qp_limit:
                 keep.append(o)
+                qs.append(q_root)
                 continue
+            q = q_root
             if o.b.size:
                 sol = qp.solve(((i, k),))
-                bound = np.inf if sol is None else bound + sol[1]
+                q = np.inf if sol is None else max(sol[1], q_root)
+                bound = bound + q
             if o.b.size == 0 or bound < cut:
                 keep.append(o)
+                qs.append(q)
         out.append(replace(d, options=tuple(keep)))
-    return DisjunctiveQP(dq.H, dq.f, dq.r, dq.u_lb, dq.u_ub, dq.A0, dq.lo0, dq.hi0, tuple(out)), qp.calls
+        qvals.append(qs)
+    return DisjunctiveQP(dq.H, dq.f, dq.r, dq.u_lb, dq.u_ub, dq.A0, dq.lo0, dq.hi0, tuple(out)), qp.calls, qvals
 
 
 def _probe_cost(dq: DisjunctiveQP) -> int:
-    """The node QPs `_probe` takes: one per option with rows."""
-    return sum(1 for d in dq.disjunctions for o in d.options if o.b.size)
+    """The node QPs `_probe` takes: the root's and one per option with rows."""
+    return 1 + sum(1 for d in dq.disjunctions for o in d.options if o.b.size)
 
 
 def _incumbent_from_hint(dq: DisjunctiveQP, hint: Array | None) -> tuple[float, Array] | None:
@@ -489,7 +575,7 @@ def _price(dq: DisjunctiveQP, U: Array) -> tuple[float, dict[int, int]]:
 
 def branch_and_bound(
     dq: DisjunctiveQP, time_limit: float | None = None, clock: Callable[[], float] = time.perf_counter,
-    abs_tol: float = 1e-9, probe_after: int | None = PROBE_AFTER_NODES, hint: Array | None = None,
+    abs_tol: float = PROOF_GAP, probe_after: int | None = PROBE_AFTER_NODES, hint: Array | None = None,
     qp_limit: int | None = None,
 ) -> BnbResult:
     """Best-first search; a search still open after `probe_after` nodes probes every option
@@ -520,10 +606,10 @@ def branch_and_bound(
     if first.U is None:  # no incumbent to probe against (hard disjunctions unresolved): keep searching
         return _search(dq, None if time_limit is None else max(time_limit - (clock() - t0), 0.0), clock, abs_tol,
                        qp_limit=left(first.qps))
-    reduced, probe_qps = _probe(dq, float(first.objective), abs_tol, qp_limit=left(first.qps))
+    reduced, probe_qps, qvals = _probe(dq, float(first.objective), abs_tol, qp_limit=left(first.qps))
     remaining = None if time_limit is None else max(time_limit - (clock() - t0), 0.0)
     second = _search(reduced, remaining, clock, abs_tol, incumbent=(float(first.objective), first.U),
-                     qp_limit=left(first.qps + probe_qps))
+                     qp_limit=left(first.qps + probe_qps), qvals=qvals)
     U = second.U if second.U is not None else first.U
     value, choices = _price(dq, U)
     bound = second.bound if second.status == "time_limit" else value
