@@ -432,7 +432,8 @@ class Companion:
             self.machine.safety.command("engage", self.clock.now())
         while not self._stop.is_set():
             self.notifier.watchdog()  # a hung setpoint loop stops the pings and systemd restarts us
-            self.flight.tick()
+            if not self.flight.exchanging:  # else the bridge's substeps tick (`_on_substep`)
+                self.flight.tick()
             next_t += period
             await asyncio.sleep(max(0.0, next_t - time.monotonic()))
 

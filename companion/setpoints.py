@@ -10,7 +10,8 @@ to the autopilot link. Mode commands may retry for seconds, so they run as tasks
 The plan tracker (`companion.tracking.tracker`, docs/tracker.md) turns each adopted plan into the
 setpoint at each tick; the supervisor checks it like any other, and without the tracker (off, not
 built, a failed or overrun solve) the stream holds the plan's next velocity v_{t+1}. In lock-step
-SITL the bridge asks for a setpoint at each substep (`schema.SimTick`, `Flight.set_exchange`), and
+SITL the bridge asks for a setpoint at each substep (`schema.SimTick`, `Flight.set_exchange`): those
+ticks and the adoptions are the stream then (the wall-time loop skips, `Flight.exchanging`), and
 the tracker runs as in real time on simulated time; a bridge that flies a whole step on the last
 setpoint it has (`exchange_setpoints = false`) gets commands held per step (stage Δt), velocity only.
 """
@@ -56,6 +57,13 @@ class Flight:
     def set_exchange(self, period_s: float | None) -> None:
         """Lock-step: the bridge's setpoint period inside a step (`SimClock.setpoint_period_s`; None: none)."""
         self.track.set_exchange(period_s)
+
+    @property
+    def exchanging(self) -> bool:
+        """Lock-step with the substep exchange: the bridge's substeps (and adopted plans) call `tick`, and simulated
+        time stands between them, so a tick of the wall-time stream would only send the same setpoint again and
+        race the bridge reading it (the stream's loop skips it then)."""
+        return self.track.lockstep and self.track.exchange_s is not None
 
     def _spawn(self, coro: Any) -> None:
         task = asyncio.get_running_loop().create_task(coro)

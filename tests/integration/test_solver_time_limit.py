@@ -27,7 +27,10 @@ P99_GAP_S, MAX_GAP_S = 0.250, 0.500
 
 
 def test_time_limited_solves_fly_incumbent_or_shifted_plan_without_setpoint_gaps(tmp_path):
-    text = scenario_text("tlimit", 2, ZENOH_BASE, MAV_BASE, planner_extra="time_limit_s = 0.0003")
+    # the wall-time stream, as in the field: with the substep exchange (the default) a lock-step companion streams at
+    # the bridge's substeps only (`Flight.exchanging`), and simulated time stands while the team plans
+    text = scenario_text("tlimit", 2, ZENOH_BASE, MAV_BASE, planner_extra="time_limit_s = 0.0003",
+                         sitl_extra="\n[bridge.lockstep]\nexchange_setpoints = false")
     with running_team(tmp_path, text, relay=True) as team:
         team.wait(lambda: len(team.status) == 2 and all(s.mode == "tracking" for s in team.status.values())
                   and team.step() >= 3, 120, "both tracking")
