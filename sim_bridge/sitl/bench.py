@@ -4,7 +4,9 @@ For N agents placed around the target (within 30 m, as the paper's Fig. 8),
 fly a short lock-step mission and read every companion's per-step timing log.
 The sequential round of a step runs from the first agent's step start to the
 last agent's step end (the last in the order finishes last). Setpoint gaps are wall time between
-consecutive setpoints while the solver works in its worker process.
+consecutive setpoints. With the substep exchange (the default) the substeps are the stream and nothing is sent
+while simulated time stands, so the gaps include the team's planning; with `--no-exchange` they are the wall-time
+stream's while the solver works in its worker process.
 """
 from __future__ import annotations
 
