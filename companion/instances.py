@@ -20,12 +20,14 @@ from companion.core.models import PointMassModel
 from companion.core.planning.p3 import P3Problem, Weights
 
 if TYPE_CHECKING:
-    from companion.instance_schema import ObstacleIn, P3InstanceIn, WeightsIn, format_validation_error
+    from companion.instance_schema import EnvelopeIn, ObstacleIn, P3InstanceIn, WeightsIn, format_validation_error
 
-__all__ = ["WeightsIn", "ObstacleIn", "P3InstanceIn", "InstanceError", "problem_from_json", "problem_to_instance",
+__all__ = ["WeightsIn", "ObstacleIn", "EnvelopeIn", "P3InstanceIn", "InstanceError", "problem_from_json", "problem_to_instance",
            "format_validation_error"]
 
-_SCHEMA_NAMES = ("WeightsIn", "ObstacleIn", "P3InstanceIn", "format_validation_error")
+_SCHEMA_NAMES = ("WeightsIn", "ObstacleIn", "EnvelopeIn", "P3InstanceIn", "format_validation_error")
+#: the keys the fast path checks; any other (the hard constraints, the envelope, the tie-break, ...) goes
+#: through the schema
 _KEYS = {"horizon", "dt", "eta", "mass", "v_max", "u_max", "radius", "weights", "agent_state", "goal",
          "target_prediction", "peer_plans", "obstacles", "interference_polytope"}
 _POSITIVE = {"dt": D.DT_S, "mass": D.MASS_KG, "v_max": D.AGENT_V_MAX_M_S, "u_max": D.AGENT_U_MAX_N,
@@ -117,7 +119,10 @@ def problem_from_json(raw: object) -> P3Problem:
 
 
 def problem_to_instance(problem: P3Problem) -> dict[str, object]:
-    """The JSON form of a P3Problem (inverse of P3InstanceIn.to_problem)."""
+    """The JSON form of a P3Problem, every field written (inverse of P3InstanceIn.to_problem:
+    `problem_from_json(problem_to_instance(p))` is `p`)."""
+    env = problem.envelope
+    lo, hi = problem.area_lo, problem.area_hi
     return {
         "horizon": problem.horizon, "dt": problem.model.dt, "eta": problem.model.eta, "mass": problem.model.mass,
         "v_max": problem.v_max, "u_max": problem.u_max, "radius": problem.radius,
@@ -127,4 +132,12 @@ def problem_to_instance(problem: P3Problem) -> dict[str, object]:
         "peer_plans": {str(k): np.asarray(v).tolist() for k, v in problem.peer_plans.items()},
         "obstacles": [{"min": list(o.min_corner), "max": list(o.max_corner)} for o in problem.obstacles],
         "interference_polytope": problem.interference_polytope,
+        "discretisation": problem.model.discretisation, "margin": problem.margin,
+        "area_lo": None if lo is None else np.asarray(lo, float).tolist(),
+        "area_hi": None if hi is None else np.asarray(hi, float).tolist(),
+        "min_separation_m": problem.min_separation_m, "obstacle_inflation_m": problem.obstacle_inflation_m,
+        "obstacle_segments": problem.obstacle_segments, "relax_m": problem.relax_m, "tie_break": problem.tie_break,
+        "envelope": None if env is None else {"v_max_h": env.v_max_h, "v_max_up": env.v_max_up,
+                                              "v_max_down": env.v_max_down, "a_max": env.a_max,
+                                              "sides": env.sides, "a_z_share": env.a_z_share},
     }
