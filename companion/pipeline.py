@@ -245,6 +245,22 @@ def predict_target(tm: TargetModel, mean: Array, cov: Array, controls: Array, mo
     return predict_trajectory(tm.model, mean, cov, controls, tm.Q)
 
 
+def p3_problem(ps: PlannerSettings, own_state: Array, target_prediction: Array, target_goal: Array | None,
+               peer_plans: Mapping[int, Array]) -> P3Problem:
+    """The P3 instance (eq. mi, P3_1–P3_11, with the hard constraints and envelope) that `plan` solves: the one
+    place it is built, so a recorded instance (`record_p3`) is exactly the solved one."""
+    goal = target_prediction[-1] if ps.agent_goal == "target_prediction" or target_goal is None else target_goal
+    return P3Problem(
+        model=ps.model, horizon=ps.horizon, v_max=ps.v_max, u_max=ps.u_max, radius=ps.radius, weights=ps.weights,
+        agent_state=np.asarray(own_state, float), goal=np.asarray(goal, float),
+        target_prediction=np.asarray(target_prediction, float), peer_plans=dict(peer_plans),
+        obstacles=ps.obstacles, interference_polytope=ps.interference_polytope,
+        area_lo=None if ps.area_lo is None else np.asarray(ps.area_lo, float),
+        area_hi=None if ps.area_hi is None else np.asarray(ps.area_hi, float),
+        min_separation_m=ps.min_separation_m, obstacle_inflation_m=ps.obstacle_inflation_m, envelope=ps.envelope,
+    )
+
+
 def plan(
     ps: PlannerSettings, own_state: Array, target_prediction: Array, target_goal: Array | None,
     peer_plans: Mapping[int, Array], time_limit: float | None, warm_start: Array | None = None,
@@ -255,16 +271,7 @@ def plan(
     incumbent for the exact branch-and-bound; it never changes the optimal value. `ps.qp_limit`
     is the per-solve work budget (node QPs) after which the incumbent is flown.
     """
-    goal = target_prediction[-1] if ps.agent_goal == "target_prediction" or target_goal is None else target_goal
-    problem = P3Problem(
-        model=ps.model, horizon=ps.horizon, v_max=ps.v_max, u_max=ps.u_max, radius=ps.radius, weights=ps.weights,
-        agent_state=np.asarray(own_state, float), goal=np.asarray(goal, float),
-        target_prediction=np.asarray(target_prediction, float), peer_plans=dict(peer_plans),
-        obstacles=ps.obstacles, interference_polytope=ps.interference_polytope,
-        area_lo=None if ps.area_lo is None else np.asarray(ps.area_lo, float),
-        area_hi=None if ps.area_hi is None else np.asarray(ps.area_hi, float),
-        min_separation_m=ps.min_separation_m, obstacle_inflation_m=ps.obstacle_inflation_m, envelope=ps.envelope,
-    )
+    problem = p3_problem(ps, own_state, target_prediction, target_goal, peer_plans)
     return solve_p3(problem, backend=ps.backend, time_limit=time_limit, mip_gap=ps.mip_gap, warm_start=warm_start,
                     qp_limit=ps.qp_limit or None)
 

@@ -80,6 +80,7 @@ class Companion:
         self._handles: list[Any] = []
         self._worker: SolverWorker | None = None
         self._log_file: Any = None
+        self._p3_file: Any = None  # cfg.record_p3: log_dir/p3_agent<id>.jsonl
         self._wake: asyncio.TimerHandle | None = None
         self._solves: set[asyncio.Task[None]] = set()  # running solves (a task without a reference may be collected)
         self._step_marks: dict[str, float] = {}  # the running step's wall marks and shell-side timings
@@ -139,6 +140,8 @@ class Companion:
         log_dir = Path(self.cfg.log_dir)
         log_dir.mkdir(parents=True, exist_ok=True)
         self._log_file = (log_dir / f"agent{self.id}.jsonl").open("a", encoding="utf-8")
+        if self.cfg.record_p3:
+            self._p3_file = (log_dir / f"p3_agent{self.id}.jsonl").open("a", encoding="utf-8")
 
     # ------------------------------------------------------------------ identity (one agent id, one drone)
     def _claim_agent_id(self, s: Any) -> None:
@@ -189,6 +192,11 @@ class Companion:
                 self._log_file.close()
             except OSError as exc:  # the last buffered records could not be written either (already counted)
                 log.warning("closing the step log: %s", exc)
+        if self._p3_file is not None:
+            try:
+                self._p3_file.close()
+            except OSError as exc:
+                log.warning("closing the P3 record: %s", exc)
 
     # ------------------------------------------------------------------ into the machine
     def _feed(self, inp: StepInput) -> None:
@@ -333,6 +341,7 @@ class Companion:
 
     async def _solve(self, s: Solve) -> None:
         assert self._worker is not None
+        sim_time = self.clock.now()
         try:
             result = await self._worker.call(pipeline.solve, s.request)
             answer = Solved(s.request_id, self.wait_clock.now(), result=result)
@@ -340,6 +349,31 @@ class Companion:
             log.exception("solve %d failed", s.request_id)
             answer = Solved(s.request_id, self.wait_clock.now(), error=f"{type(exc).__name__}: {exc}")
         self._feed(answer)
+        if self._p3_file is not None and isinstance(s.request, pipeline.P3Request):
+            self._record_p3(s.request_id, sim_time, s.request, answer.result)
+
+    def _record_p3(self, request_id: int, sim_time: float, r: pipeline.P3Request, outcome: object) -> None:
+        """One line of p3_agent<id>.jsonl (`record_p3`): the solved instance (the same `pipeline.p3_problem`
+        that `plan` builds), its warm start and budget, and the answer; replayed by
+        `python -m companion.bench.planner_search --recorded`. After the answer, off the step's path;
+        a failed write is counted like the step log's."""
+        from companion.instances import problem_to_instance
+
+        problem = pipeline.p3_problem(r.ps, r.own_state, r.target_prediction, r.target_goal, r.peer_plans)
+        ok = isinstance(outcome, pipeline.P3Outcome)
+        rec = {"agent": self.id, "request_id": request_id, "sim_time": sim_time,
+               "instance": problem_to_instance(problem),
+               "warm_start": None if r.warm_start is None else np.asarray(r.warm_start, float).tolist(),
+               "backend": r.ps.backend, "qp_limit": r.ps.qp_limit or None, "time_limit_s": r.time_limit_s,
+               "answer": {"status": outcome.status if ok else "error",  # type: ignore[union-attr]
+                          "objective": outcome.objective if ok else None,  # type: ignore[union-attr]
+                          "solve_time_s": outcome.solve_time_s if ok else None}}  # type: ignore[union-attr]
+        try:
+            self._p3_file.write(json.dumps(rec) + "\n")
+            self._p3_file.flush()
+        except OSError as exc:
+            self.log_write_errors += 1
+            log.warning("P3 record write failed: %s", exc)
 
     def _wake_at(self, deadline: float) -> None:
         if self._wake is not None:

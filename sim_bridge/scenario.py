@@ -140,6 +140,8 @@ class SitlIn(Strict):
     per_solve_budget_s: Annotated[float, Field(gt=0, le=10)] = 0.5  # each companion's per_solve_budget_s
     tracker: bool = D.TRACKER_ENABLED  # each companion's tracker.enabled (false: hold the plan's next velocity)
     tracker_solve_in_thread: bool = D.TRACKER_SOLVE_IN_THREAD  # each companion's tracker.solve_in_thread
+    #: each companion's record_p3: logs/p3_agent<id>.jsonl, every P3 solve as a `trackjam plan` instance (research)
+    record_p3: bool = False
     #: plain TCP and unsigned MAVLink (debugging only; `trackjam sitl --insecure`)
     insecure: bool = False
     #: a MAVLink 2 signing key file (relative to the scenario file); empty: a fresh key per run

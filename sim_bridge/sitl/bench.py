@@ -29,6 +29,8 @@ def add_bench_arguments(p: argparse.ArgumentParser) -> None:
                    help="planner.qp_limit: the per-solve budget in node QPs (default: the mission's; 0 = exact)")
     p.add_argument("--no-exchange", action="store_true",
                    help="bridge.lockstep.exchange_setpoints = false: fly each step on one setpoint (no substeps)")
+    p.add_argument("--record-p3", action="store_true",
+                   help="sitl.record_p3: every P3 solve to logs/p3_agent<id>.jsonl (replay: planner_search --recorded)")
     p.add_argument("--out", default=None, help="keep the runs here (default: a temporary directory)")
     p.add_argument("--zenoh-port-base", type=int, default=21000, help="run k uses base + 300 k")
     p.add_argument("--mavlink-port-base", type=int, default=31000, help="run k uses base + 300 k")
@@ -36,7 +38,7 @@ def add_bench_arguments(p: argparse.ArgumentParser) -> None:
 
 def _scenario(n: int, steps: int, horizon: int, seed: int, backend: str, port_shift: int,
               zenoh_base: int = 21000, mavlink_base: int = 31000, qp_limit: int | None = None,
-              exchange: bool = True) -> dict:
+              exchange: bool = True, record_p3: bool = False) -> dict:
     rng = np.random.default_rng(seed + n)
     target = np.array([100.0, 100.0, 30.0])
     agents = []
@@ -52,7 +54,7 @@ def _scenario(n: int, steps: int, horizon: int, seed: int, backend: str, port_sh
                     **({} if qp_limit is None else {"qp_limit": qp_limit})},
         **({} if exchange else {"bridge": {"lockstep": {"exchange_setpoints": False}}}),
         "sitl": {"warmup_s": 6.0, "zenoh_port_base": zenoh_base + port_shift, "mavlink_port_base": mavlink_base + port_shift,
-                 "gcs_port": 0},
+                 "gcs_port": 0, **({"record_p3": True} if record_p3 else {})},
     }
 
 
@@ -71,7 +73,7 @@ def run_companion_bench(args: argparse.Namespace) -> int:
         sc = run / "bench.toml"
         sc.write_text(dump_toml(_scenario(n, args.steps, args.horizon, args.seed, args.backend, 300 * k,
                                           args.zenoh_port_base, args.mavlink_port_base, args.qp_limit,
-                                          not args.no_exchange)))
+                                          not args.no_exchange, args.record_p3)))
         run_sitl(sc, run, progress_stream=None, timeout_s=900)
         per_step: dict[int, list[dict]] = {}
         gaps_max, gaps_all = [], []

@@ -186,6 +186,7 @@ def prepare(scenario_path: str | Path, out_dir: str | Path, realtime: bool = Fal
             mavlink_url=f"udpin:{agent_host(a.id)}:{sitl.mavlink_port_base + a.id - 1}", flavour=a.flavour,
             system_id=a.sysid, clock="sim", lockstep=not realtime, log_dir=str((out / "logs").resolve()),
             per_solve_budget_s=sitl.per_solve_budget_s, seed=sc.seed, tracker=TrackerIn(enabled=sitl.tracker, solve_in_thread=sitl.tracker_solve_in_thread),
+            record_p3=sitl.record_p3,
             signing_key_file=sitl.signing_key_file or None, insecure=sitl.insecure,
             zenoh=ZenohIn(listen=[f"{proto}/{agent_host(a.id)}:{zb + a.id}"], connect=[bridge_ep],
                           tls_dir=sitl.tls_dir or None),
