@@ -2,6 +2,7 @@
 
     python -m companion.bench.planner_search [--only c9T5tp,c7T10] [--json out.json]
     python -m companion.bench.planner_search --write tests/data/search_instances.json   # redraw the set
+    python -m companion.bench.planner_search --recorded RUN_DIR [--budgets 150 600] [--exact-time 3]
 
 Five groups, each one sequential round (or two) of the bench's clustered scenarios (`instances`), the
 peers' plans from a budgeted solve (`qp_limit` 60, `DRAW_QP_LIMIT`), so every instance is one a drone
@@ -16,6 +17,12 @@ depend on the machine except where the time limit ends the search.
 The set is stored (`tests/data/search_instances.json`, the `trackjam plan` format) so that every
 version of the search is measured on the same instances: redrawing it solves the peers' plans
 with the version at hand.
+
+`--recorded DIR`: the instances the companions solved in a run with `record_p3` (every
+`p3_agent*.jsonl` under DIR), each solved as the companion solves it (`branch_and_bound` on its
+disjunctive form, the recorded warm start as the hint) under each budget (default: the recorded
+`qp_limit`), against a long exact solve (`--exact-time`, 3 s); the recorded answers' own optimal
+share is printed next to the replay's as a check that the replay is the companions' search.
 """
 from __future__ import annotations
 
@@ -87,6 +94,69 @@ def _budget_line(q: int, got: list[dict]) -> str:
             f"{f', {none} without a plan' if none else ''}{f', {infeasible} infeasible' if infeasible else ''}; time p50 {np.median(t):.1f} max {t.max():.1f} ms")
 
 
+def recorded_solves(root: Path) -> list[dict]:
+    """Every line of every `p3_agent*.jsonl` under `root` (the companions' `record_p3`), in file order."""
+    out = []
+    for f in sorted(root.rglob("p3_agent*.jsonl")):
+        with f.open(encoding="utf-8") as fh:
+            out += [json.loads(line) for line in fh if line.strip()]
+    return out
+
+
+def _matches(line: dict, status: str, objective: float | None) -> bool:
+    """The replay at the recorded budget gave the recorded answer. A recorded "recovery" is a first stage
+    without a plan (the dispatcher then flew the recovery form, which the replay does not run)."""
+    rec = line["answer"]
+    if rec["status"] == "recovery":
+        return objective is None
+    if status != rec["status"]:
+        return False
+    if rec["objective"] is None or objective is None:
+        return rec["objective"] is None and objective is None
+    return abs(objective - rec["objective"]) <= 1e-9 * max(1.0, abs(rec["objective"]))
+
+
+def run_recorded(root: Path, budgets: list[int], exact_time: float, json_path: str | None = None) -> int:
+    lines = recorded_solves(root)
+    if not lines:
+        raise SystemExit(f"no p3_agent*.jsonl lines under {root}")
+    recorded_q = sorted({int(x["qp_limit"]) for x in lines if x.get("qp_limit")})
+    qs = budgets or recorded_q
+    statuses = [x["answer"]["status"] for x in lines]
+    counts = {k: statuses.count(k) for k in sorted(set(statuses))}
+    print(f"recorded: {len(lines)} P3 solves of {len({x['agent'] for x in lines})} agents under {root}, "
+          f"qp_limit {recorded_q or 'none'}; recorded optimal {counts.get('optimal', 0)} of {len(lines)} "
+          f"({100.0 * counts.get('optimal', 0) / len(lines):.1f} %) {counts}")
+    rows, same = [], {q: 0 for q in qs if q in recorded_q}
+    for x in lines:
+        dq = problem_from_json(x["instance"]).disjunctive_form()
+        hint = None if x["warm_start"] is None else np.asarray(x["warm_start"], float).reshape(-1)
+        t0 = time.perf_counter()
+        r = branch_and_bound(dq, time_limit=exact_time, hint=hint)
+        row = dict(agent=x["agent"], request_id=x["request_id"], status=r.status, objective=r.objective,
+                   t=time.perf_counter() - t0, qps=r.qps, recorded=x["answer"])
+        for q in qs:
+            t1 = time.perf_counter()
+            b = branch_and_bound(dq, hint=hint, qp_limit=q)
+            row[f"at{q}qp"] = dict(status=b.status, objective=b.objective, t=time.perf_counter() - t1, qps=b.qps)
+            if q in same and x.get("qp_limit") == q:
+                same[q] += _matches(x, b.status, b.objective)
+        rows.append(row)
+    exact = sum(x["status"] == "optimal" for x in rows)
+    t = np.asarray([x["t"] for x in rows])
+    print(f"{'':>10} exact ({exact_time:g} s limit): optimal {exact} of {len(rows)} ({100.0 * exact / len(rows):.1f} %); "
+          f"time p50 {1e3 * np.median(t):.1f} max {1e3 * t.max():.1f} ms")
+    for q in qs:
+        print(_budget_line(q, rows))
+    for q, k in same.items():
+        n = sum(x.get("qp_limit") == q for x in lines)
+        print(f"{'':>10} replay at the recorded {q} QPs: the recorded status and objective in {k} of {n}")
+    if json_path:
+        with open(json_path, "w", encoding="utf-8") as fh:
+            json.dump(rows, fh, indent=1)
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--only", default=",".join(GROUPS), help="comma-separated group names")
@@ -95,7 +165,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--write", default=None, help="draw the set afresh and write it here, then stop")
     ap.add_argument("--budgets", type=int, nargs="*", default=[],
                     help="also solve under these QP budgets and print each one's optimal share and regret")
+    ap.add_argument("--recorded", default=None, metavar="DIR",
+                    help="replay the companions' recorded solves (record_p3: every p3_agent*.jsonl under DIR)")
+    ap.add_argument("--exact-time", type=float, default=3.0,
+                    help="--recorded: the time limit (s) of each instance's exact reference solve")
     args = ap.parse_args(argv)
+    if args.recorded:
+        return run_recorded(Path(args.recorded), args.budgets, args.exact_time, args.json)
     names = [g for g in args.only.split(",") if g]
     bad = [g for g in names if g not in GROUPS]
     if bad:
