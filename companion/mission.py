@@ -413,7 +413,7 @@ class AgentConfigIn(Strict):
     seed: Annotated[int, Field(ge=0)] = 0  # this drone's particle filter
     tracker: TrackerIn = TrackerIn()  # flying the plan between the steps
     #: research: log_dir/p3_agent<id>.jsonl, every P3 solve as a `trackjam plan` instance with its warm start,
-    #: budget and answer (~10 kB per solve)
+    #: budget and answer (~4 kB per solve at T = 5 with 8 peers)
     record_p3: Annotated[bool, Field(strict=True)] = False
 
     @field_validator("mavlink_url")

@@ -128,8 +128,10 @@ def run_recorded(root: Path, budgets: list[int], exact_time: float, json_path: s
           f"qp_limit {recorded_q or 'none'}; recorded optimal {counts.get('optimal', 0)} of {len(lines)} "
           f"({100.0 * counts.get('optimal', 0) / len(lines):.1f} %) {counts}")
     rows, same = [], {q: 0 for q in qs if q in recorded_q}
+    via_dispatch = dict.fromkeys(same, 0)
     for x in lines:
-        dq = problem_from_json(x["instance"]).disjunctive_form()
+        problem = problem_from_json(x["instance"])
+        dq = problem.disjunctive_form()
         hint = None if x["warm_start"] is None else np.asarray(x["warm_start"], float).reshape(-1)
         t0 = time.perf_counter()
         r = branch_and_bound(dq, time_limit=exact_time, hint=hint)
@@ -140,7 +142,12 @@ def run_recorded(root: Path, budgets: list[int], exact_time: float, json_path: s
             b = branch_and_bound(dq, hint=hint, qp_limit=q)
             row[f"at{q}qp"] = dict(status=b.status, objective=b.objective, t=time.perf_counter() - t1, qps=b.qps)
             if q in same and x.get("qp_limit") == q:
-                same[q] += _matches(x, b.status, b.objective)
+                if _matches(x, b.status, b.objective):
+                    same[q] += 1
+                else:  # e.g. no plan in the budget: the dispatcher went on to the recovery search
+                    ws = None if hint is None else hint.reshape(-1, 3)
+                    d = solve_p3(problem, warm_start=ws, qp_limit=q)
+                    via_dispatch[q] += _matches(x, d.status, d.objective if d.usable else None)
         rows.append(row)
     exact = sum(x["status"] == "optimal" for x in rows)
     t = np.asarray([x["t"] for x in rows])
@@ -150,7 +157,8 @@ def run_recorded(root: Path, budgets: list[int], exact_time: float, json_path: s
         print(_budget_line(q, rows))
     for q, k in same.items():
         n = sum(x.get("qp_limit") == q for x in lines)
-        print(f"{'':>10} replay at the recorded {q} QPs: the recorded status and objective in {k} of {n}")
+        print(f"{'':>10} replay at the recorded {q} QPs: the recorded status and objective in {k} of {n} "
+              f"(branch_and_bound), {via_dispatch[q]} more through the dispatcher (solve_p3: the recovery search)")
     if json_path:
         with open(json_path, "w", encoding="utf-8") as fh:
             json.dump(rows, fh, indent=1)
