@@ -442,7 +442,7 @@ def _search(
             why = "open-node limit"
             break
         if node_limit is not None and nodes >= node_limit and (
-                probe_cost is None or qp_limit is None or qp_limit - qp.calls >= probe_cost):
+                probe_cost is None or qp_limit is None or PROBE_SHARE * (qp_limit - qp.calls) >= probe_cost):
             return BnbResult("node_limit", best_U, best_val, heap[0].bound, nodes, qp.calls, "node limit")
         node = heapq.heappop(heap)
         if not node.evaluated:
@@ -499,6 +499,10 @@ PROBE_AFTER_NODES = 30
 #: when what is left of a QP budget at the node limit is less than the probe's cost (one QP per option with
 #: rows), search on instead of probing: a probe cut short by the budget drops nothing and leaves the restart no QPs
 PROBE_FITS = True
+#: ... and only when the probe takes at most this share of what is left of the budget: a probe that leaves the
+#: restart little search ends on its first incumbent (recorded 9-agent SITL solves at 1000 QPs: regret mean
+#: 22.2 with share 1, 10.9 with 0.5; at 3000 QPs the same either way, docs/planner.md)
+PROBE_SHARE = 0.5
 MAX_OPEN_NODES = 200_000  # a queue this long (~100 MB) ends the search like a deadline
 
 
