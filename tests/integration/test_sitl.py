@@ -57,6 +57,10 @@ def test_short_sitl_run_tracks_and_report_rebuilds(tmp_path):
         subs = [r["substeps"] for r in recs if "substeps" in r]
         # (the first record also counts the warm-up steps answered before the companion's first step record)
         assert len(subs) >= s["steps"] - 1 and subs[0] % 9 == 0 and set(subs[1:]) <= {9}, subs
+        # ... and those substeps (with the adoption of each plan) are the whole stream: nothing is sent while
+        # simulated time stands (`Flight.exchanging`), so a step carries its 9 substeps' setpoints and one or two more
+        sent = [(r["substeps"], r["setpoints"]) for r in recs[1:] if "substeps" in r and "setpoints" in r]
+        assert sent and all(n <= k + 2 for k, n in sent), sent
     assert proc.stderr.splitlines()[-1].startswith("end: "), proc.stderr[-500:]
     # counts within their definitional bounds
     assert 0 <= s["mean_detections_per_step"] <= 3 and 0 <= s["mean_interference_per_step"] <= 6
