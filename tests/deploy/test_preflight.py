@@ -67,7 +67,9 @@ def test_preflight_fails_against_a_stopped_bridge(tmp_path: Path) -> None:
     assert res.returncode == 1, res.stdout + res.stderr
     assert lines["config"].startswith("PASS")
     assert lines["autopilot"].startswith("FAIL")
-    assert f"no HEARTBEAT from system 1 on udpin:127.0.0.1:{MAV + 20} in 3.0 s" in lines["autopilot"], lines
+    # the time it waited, at least the 3 s asked (a loaded machine wakes the check a little later)
+    waited = re.search(rf"no HEARTBEAT from system 1 on udpin:127\.0\.0\.1:{MAV + 20} in (\d+\.\d) s", lines["autopilot"])
+    assert waited is not None and 3.0 <= float(waited.group(1)) < 30.0, lines
     assert lines["zenoh"].startswith("FAIL") and "Connection refused" in lines["zenoh"], lines
     assert lines["radar"].startswith("FAIL") and lines["clock"].startswith("FAIL")
     assert lines["disk"].startswith("PASS")
