@@ -57,3 +57,15 @@ def test_the_tie_break_keeps_the_paper_optimum_to_its_bound():
 def test_tie_break_must_be_non_negative():
     with pytest.raises(ValueError, match="tie_break"):
         dataclasses.replace(_fig4_agent1(), tie_break=-1.0)
+
+
+@pytest.mark.parametrize("seed", [1, 2, 3])
+def test_scip_proves_the_tie_broken_optimum_and_flies_bnbs_plan(seed):
+    """With the tie-break on, SCIP closes its gap (one epigraph per squared variable) and returns bnb's plan."""
+    from tests.unit.test_p3 import random_problem
+
+    problem = dataclasses.replace(random_problem(np.random.default_rng(seed), T=3, n_peers=1), tie_break=TIE_BREAK)
+    scip, bnb = solve_p3(problem, backend="scip", time_limit=20), solve_p3(problem, backend="bnb")
+    assert scip.status == "optimal" and bnb.status == "optimal", (scip.message, bnb.message)
+    assert abs(scip.objective - bnb.objective) <= 1e-6 * max(1.0, abs(bnb.objective))
+    assert np.max(np.abs(scip.positions - bnb.positions)) < 1e-2

@@ -1,8 +1,11 @@
 """SCIP backend (open source, exact MIQP by spatial branch-and-bound): the named cross-check of `bnb`.
 
-SCIP takes only linear objectives, so ½xᵀPx enters through an epigraph
-variable t ≥ ½xᵀPx; the returned objective is recomputed from x, not read
-from t, so its accuracy does not depend on the epigraph's tolerance.
+SCIP takes only linear objectives, so ½xᵀPx enters through epigraph variables: with a diagonal P (P3's
+terminal cost on p_T and the tie-break ε‖U‖², P1's and P2's terms) one t_i ≥ ½P_ii x_i² per variable, else
+one t ≥ ½xᵀPx. The separable form is what lets SCIP close its gap with the tie-break on: six T = 3 P3
+instances (tests/unit/test_p3_ties.py) are proved in 0.05–0.1 s each, against 4 of 6 still open at a 20 s
+limit with one epigraph of the sum. The returned objective is recomputed from x, not read from t, so its
+accuracy does not depend on the epigraphs' tolerance.
 """
 from __future__ import annotations
 
@@ -12,6 +15,13 @@ import numpy as np
 import pyscipopt as scip
 
 from companion.core.planning.miqp import MIQP, SolverOutput
+
+
+#: one epigraph per variable when P is diagonal (see the module docstring)
+SEPARABLE = True
+#: SCIP's feasibility tolerance (its default 1e-6 lets each epigraph sit 1e-6 under its square: with many of them
+#: the proved bound and the plan drift by the tie-break's own scale)
+SCIP_FEASTOL = 1e-9
 
 
 class ScipBackend:
@@ -25,6 +35,7 @@ class ScipBackend:
         m.setParam("limits/gap", mip_gap)
         m.setParam("limits/absgap", mip_gap)
         m.setParam("parallel/maxnthreads", 1)
+        m.setParam("numerics/feastol", SCIP_FEASTOL)
         if time_limit is not None:
             m.setParam("limits/time", max(float(time_limit), 1e-3))
         x = [
@@ -38,7 +49,14 @@ class ScipBackend:
                 m.addCons(expr <= float(rhs[r]) if sense == "le" else expr == float(rhs[r]))
         obj = scip.quicksum(float(problem.q[i]) * x[i] for i in np.nonzero(problem.q)[0])
         P = problem.P.tocoo()
-        if P.nnz:
+        if P.nnz and SEPARABLE and np.all(P.row == P.col):
+            # a diagonal P (P3's terminal cost on p_T, the tie-break on the controls): one epigraph per variable,
+            # each a univariate convex square that SCIP bounds far more tightly than one epigraph of the sum
+            for i, v in zip(P.row, P.data):
+                t = m.addVar(lb=0.0, ub=None, name=f"epigraph{i}")
+                m.addCons(0.5 * float(v) * x[i] * x[i] <= t)
+                obj = obj + t
+        elif P.nnz:
             t = m.addVar(lb=0.0, ub=None, name="epigraph")
             quad = scip.quicksum(0.5 * float(v) * x[i] * x[j] for i, j, v in zip(P.row, P.col, P.data))
             m.addCons(quad <= t)
