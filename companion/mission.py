@@ -160,6 +160,8 @@ class PlannerIn(Strict):
     # Deterministic (a time limit is not: lock-step replays need the same plans under any load) and the
     # same in the companion and the in-process experiment. 0: no budget (exact, to time_limit_s).
     qp_limit: Annotated[int, Field(ge=0, le=10_000_000)] = D.QP_LIMIT
+    #: ε of P3's tie-break ε‖U‖² (per N²): the same plan from every solver among tied optima; 0: the paper's objective
+    tie_break: Annotated[float, Field(ge=0, le=1e-3, allow_inf_nan=False)] = D.TIE_BREAK
     #: hard minimum distance (m) from every peer's plan at every step (docs/planner.md); 0: off
     min_separation_m: NonNeg = D.MIN_SEPARATION_M
     #: obstacles are inflated by vehicle_radius_m + obstacle_margin_m (tracking margin) and cleared along each segment
@@ -269,7 +271,7 @@ class MissionIn(Strict):
                                area_lo=(self.area.min[0], self.area.min[1], self.planning_floor_m()),
                                area_hi=tuple(self.area.max), min_separation_m=p.min_separation_m,
                                obstacle_inflation_m=p.vehicle_radius_m + p.obstacle_margin_m,
-                               envelope=self.airframe.envelope())
+                               envelope=self.airframe.envelope(), tie_break=p.tie_break)
 
     def safety_limits(self) -> SafetyLimits:
         s = self.safety

@@ -17,6 +17,7 @@ from typing import Literal
 import numpy as np
 from numpy.typing import NDArray
 
+from companion import defaults as D
 from companion.core.estimation.fusion import fuse_chain, fuse_chain_with_models
 from companion.core.estimation.imm import (IMMFilter, MixturePrediction, MotionHypothesis,
                                            default_hypotheses, floor_probabilities, predict_mixture)
@@ -78,6 +79,7 @@ class PlannerSettings:
     min_separation_m: float = 5.0  # `[planner] min_separation_m`
     obstacle_inflation_m: float = 1.5  # `[planner] vehicle_radius_m + obstacle_margin_m`
     envelope: Envelope | None = DEFAULT_ENVELOPE  # `[airframe]` in every plan (`MissionIn.planner_settings`)
+    tie_break: float = D.TIE_BREAK  # `[planner] tie_break`
 
 
 def floor_cov(cov: Array) -> tuple[Array, bool]:
@@ -258,6 +260,7 @@ def p3_problem(ps: PlannerSettings, own_state: Array, target_prediction: Array, 
         area_lo=None if ps.area_lo is None else np.asarray(ps.area_lo, float),
         area_hi=None if ps.area_hi is None else np.asarray(ps.area_hi, float),
         min_separation_m=ps.min_separation_m, obstacle_inflation_m=ps.obstacle_inflation_m, envelope=ps.envelope,
+        tie_break=ps.tie_break,
     )
 
 

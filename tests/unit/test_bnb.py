@@ -1,6 +1,7 @@
 """The structured branch-and-bound for P3 against the MIQP backends (exactness) and under deadlines."""
 from __future__ import annotations
 
+import dataclasses
 import importlib.util
 
 import numpy as np
@@ -224,7 +225,7 @@ def test_partitioned_children_keep_the_optimum_and_cut_nodes(monkeypatch: pytest
     for seed in (11, 12, 13, 14):
         plain, split = [], []
         for problem, _ in _round(seed, 9, 5, "clustered", 0, 1.0):
-            dq = p3_disjunctive(problem)
+            dq = p3_disjunctive(dataclasses.replace(problem, tie_break=0.0))  # the counts above: the paper's objective
             with monkeypatch.context() as m:
                 m.setattr(bnb, "PARTITION", False)
                 m.setattr(bnb, "EAGER", False)
@@ -233,7 +234,7 @@ def test_partitioned_children_keep_the_optimum_and_cut_nodes(monkeypatch: pytest
         for a, b in zip(plain, split):
             assert a.status == b.status
             if a.status == "optimal":
-                assert _rel(a.objective, b.objective) < 1e-9
+                assert _rel(a.objective, b.objective) < 2 * bnb.PROOF_GAP  # each proved to the gap
         assert sum(r.nodes for r in split) <= sum(r.nodes for r in plain), seed
         total_plain += sum(r.nodes for r in plain)
         total_split += sum(r.nodes for r in split)
@@ -269,7 +270,8 @@ def test_a_budget_too_small_for_the_probe_goes_to_the_search(monkeypatch: pytest
     from companion.instances import problem_from_json
 
     stored = json.loads((Path(__file__).resolve().parents[1] / "data" / "search_instances.json").read_text())
-    dq = p3_disjunctive(dataclasses.replace(problem_from_json(stored["c9T5w1"][4]), envelope=None))
+    # the paper's objective (no tie-break): with ε‖U‖² the search carried on proves it at once either way
+    dq = p3_disjunctive(dataclasses.replace(problem_from_json(stored["c9T5w1"][4]), envelope=None, tie_break=0.0))
     assert 150 < bnb._probe_cost(dq) < 600
     for budget in (150, 600):
         res = bnb.branch_and_bound(dq, qp_limit=budget)
@@ -279,4 +281,4 @@ def test_a_budget_too_small_for_the_probe_goes_to_the_search(monkeypatch: pytest
             cut = bnb.branch_and_bound(dq, qp_limit=budget)
         assert cut.status == "time_limit" and cut.objective > res.objective + 0.5
     exact = bnb.branch_and_bound(dq)
-    assert exact.status == "optimal" and _rel(exact.objective, res.objective) < 1e-9
+    assert exact.status == "optimal" and _rel(exact.objective, res.objective) < 2 * bnb.PROOF_GAP

@@ -16,11 +16,11 @@ whose polytope is out of reach of the agent at that step are fixed (see
 
 Ties: P3 has many exactly tied optima (the same detections, interference and terminal point reached by
 different paths), and solvers break them differently. `P3Problem.tie_break` = ε > 0 (`TIE_BREAK` =
-1e-6 per N² is the tested value) adds ε‖U‖² on the controls to every form: strictly convex, so for a
-given choice of options the plan is unique, and among tied choices the least control effort wins —
-the same plan from `bnb`, SCIP and Gurobi. It is part of the reported objective; it moves the P3
-optimum by at most ε · 3T · u_max² (0.019 at T = 10, u_max = 25 N). Off (0) by default: SCIP does
-not close its 1e-9 gap on the ε‖U‖² epigraph (T = 3 instances end on a 60 s limit).
+1e-6 per N², the default; `[planner] tie_break`) adds ε‖U‖² on the controls to every form: strictly
+convex, so for a given choice of options the plan is unique, and among tied choices the least control
+effort wins — the same plan from `bnb`, SCIP and Gurobi. It is part of the reported objective; it moves
+the P3 optimum by at most ε · 3T · u_max² (0.019 at T = 10, u_max = 25 N). SCIP proves it with one
+epigraph per squared variable (`backends.scip`); 0 is the paper's objective, with its tied optima.
 
 Two generic forms of the same problem: the big-M MIQP (`build_p3`, for SCIP and Gurobi)
 and the disjunctive QP in the controls (`p3_disjunctive`, for the structured `bnb`), whose
@@ -37,6 +37,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 from numpy.typing import NDArray
 
+from companion import defaults as D
 from companion.core.geometry import Cuboid, circumscribing_dodecahedron_halfspaces, dodecahedron_halfspaces
 from companion.core.models import PointMassModel
 from companion.core.planning import hard, verify
@@ -57,8 +58,8 @@ if TYPE_CHECKING:  # the MIQP form (SCIP, Gurobi) is built on demand: `trackjam 
 
 Array = NDArray[np.float64]
 
-#: ε of the tie-break ε‖U‖² (see the module docstring): the value `P3Problem.tie_break` is tested with
-TIE_BREAK = 1e-6
+#: ε of the tie-break ε‖U‖² (see the module docstring), `P3Problem.tie_break`'s default
+TIE_BREAK = D.TIE_BREAK
 
 
 @dataclass(frozen=True)
@@ -103,7 +104,7 @@ class P3Problem:
     #: every hard constraint loosened by this (m): the recovery plan's second stage
     relax_m: float = 0.0
     #: ε of the tie-break ε‖U‖² (per N²; 0: the paper's objective, with its tied optima)
-    tie_break: float = 0.0
+    tie_break: float = TIE_BREAK
     #: the airframe's speed and acceleration limits on every planned step (`envelope`); None: the paper's boxes only
     envelope: Envelope | None = DEFAULT_ENVELOPE
 
