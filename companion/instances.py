@@ -9,6 +9,7 @@ anything else goes through the schema, so a bad field is still reported by its n
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 from typing import TYPE_CHECKING, Any
 
@@ -137,7 +138,5 @@ def problem_to_instance(problem: P3Problem) -> dict[str, object]:
         "area_hi": None if hi is None else np.asarray(hi, float).tolist(),
         "min_separation_m": problem.min_separation_m, "obstacle_inflation_m": problem.obstacle_inflation_m,
         "obstacle_segments": problem.obstacle_segments, "relax_m": problem.relax_m, "tie_break": problem.tie_break,
-        "envelope": None if env is None else {"v_max_h": env.v_max_h, "v_max_up": env.v_max_up,
-                                              "v_max_down": env.v_max_down, "a_max": env.a_max,
-                                              "sides": env.sides, "a_z_share": env.a_z_share},
+        "envelope": None if env is None else dataclasses.asdict(env),
     }

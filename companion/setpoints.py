@@ -63,7 +63,7 @@ class Flight:
         """Lock-step with the substep exchange: the bridge's substeps (and adopted plans) call `tick`, and simulated
         time stands between them, so a tick of the wall-time stream would only send the same setpoint again and
         race the bridge reading it (the stream's loop skips it then)."""
-        return self.track.lockstep and self.track.exchange_s is not None
+        return self.track.exchanging
 
     def _spawn(self, coro: Any) -> None:
         task = asyncio.get_running_loop().create_task(coro)
@@ -212,6 +212,11 @@ class FlightTracker:
     def held(self) -> bool:
         """Lock-step without substeps: the bridge flies the whole step on one command."""
         return self.lockstep and self.exchange_s is None
+
+    @property
+    def exchanging(self) -> bool:
+        """Lock-step with substeps: the bridge asks for a setpoint at each one (`Flight.exchanging`)."""
+        return self.lockstep and self.exchange_s is not None
 
     def set_exchange(self, period_s: float | None) -> None:
         if period_s != self.exchange_s:

@@ -312,13 +312,14 @@ def _search(
     cheapest = pricer.cheapest.tolist()
     thr = _Threshold(D, qvals) if qvals is not None and THRESHOLD else None
 
-    def extra(qp_value: float, fixed: dict[int, int]) -> float:
-        if thr is None:
-            return 0.0
+    def free_of(fixed: dict[int, int]) -> Array:
         free = np.ones(len(D), dtype=bool)
         if fixed:
             free[list(fixed)] = False
-        return thr.extra(qp_value, free)
+        return free
+
+    def extra(qp_value: float, fixed: dict[int, int]) -> float:
+        return 0.0 if thr is None else thr.extra(qp_value, free_of(fixed))
 
     heap: list[_Node] = [_Node(root[1] + base0 + extra(root[1], {}), 0, {}, (), base0, root[0], root[1], True, root[2])]
     seq = 0
@@ -332,9 +333,7 @@ def _search(
         """The node's plan value (its QP solution, each free disjunction at its cheapest holding option)
         and the disjunction to branch on (−1: every free one holds at its cheapest, a leaf)."""
         real, depth = pricer.realised(node.U)
-        free = np.ones(len(D), dtype=bool)
-        if node.fixed:
-            free[list(node.fixed)] = False
+        free = free_of(node.fixed)
         excess = np.where(free, real - pricer.cheapest, 0.0)
         # every disjunction at its cheapest option that holds at U, fixed ones too: a fixed "pay" whose
         # peer U happens to clear costs nothing, so the value is exactly what the plan scores
