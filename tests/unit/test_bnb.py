@@ -282,3 +282,75 @@ def test_a_budget_too_small_for_the_probe_goes_to_the_search(monkeypatch: pytest
         assert cut.status == "time_limit" and cut.objective > res.objective + 0.5
     exact = bnb.branch_and_bound(dq)
     assert exact.status == "optimal" and _rel(exact.objective, res.objective) < 2 * bnb.PROOF_GAP
+
+
+def _recorded_sitl9() -> list[tuple[object, np.ndarray | None]]:
+    """Eight P3 solves of a recorded 9-agent lock-step SITL run (`trackjam bench companion --agents 9
+    --record-p3`, every 46th line from the 6th), with their warm starts: instances the drones meet."""
+    import json
+    from pathlib import Path
+
+    from companion.instances import problem_from_json
+
+    path = Path(__file__).resolve().parents[1] / "data" / "recorded_p3_sitl9.jsonl"
+    out = []
+    for line in path.read_text().splitlines():
+        x = json.loads(line)
+        hint = None if x["warm_start"] is None else np.asarray(x["warm_start"], float).reshape(-1)
+        out.append((p3_disjunctive(problem_from_json(x["instance"])), hint))
+    return out
+
+
+def test_neighbourhoods_give_better_plans_under_the_drones_budget(monkeypatch: pytest.MonkeyPatch) -> None:
+    """At the companion's 150 QPs the search stays far from a proof on the drones' instances (gaps of 70–250
+    objective units at 45 QPs); searching the incumbent's one-step neighbourhoods (bnb.NEIGHBOURHOODS) with the
+    rest of the budget finds better plans: 7 of these 8 better, none worse, the sum 761.6 → 566.1. Each plan is
+    what it scores and keeps the budget (a solve with no incumbent may overrun it to its first plan, as without)."""
+    from companion.core.planning.backends import bnb
+
+    plain, lns = [], []
+    for dq, hint in _recorded_sitl9():
+        with monkeypatch.context() as m:
+            m.setattr(bnb, "NEIGHBOURHOODS", False)
+            a = bnb.branch_and_bound(dq, hint=hint, qp_limit=150)
+        b = bnb.branch_and_bound(dq, hint=hint, qp_limit=150)
+        for r in (a, b):
+            assert r.U is not None and r.objective is not None and r.status == "time_limit"
+            value, _ = bnb._price(dq, r.U)
+            assert abs(value - r.objective) <= 1e-9 * max(1.0, abs(value))
+            assert r.qps <= 150 + bnb.DIVE_QPS
+        plain.append(a.objective)
+        lns.append(b.objective)
+    better = sum(b < a - 1e-6 for a, b in zip(plain, lns))
+    worse = sum(b > a + 1e-6 for a, b in zip(plain, lns))
+    assert better >= 5 and worse <= 1, (plain, lns)
+    assert sum(lns) < 0.9 * sum(plain)
+
+
+def test_neighbourhoods_leave_a_small_gap_to_the_proof(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A gap of a few decisions' worth (≤ NEIGHBOURHOOD_GAP × the largest option cost) at 30 % of the budget is
+    left to the proof: the stored c9T5w1 instances the plain search proves within 150 QPs stay proved, the same
+    optimum (with the neighbourhoods whatever the gap, 3 of those 17 end the budget unproved)."""
+    import json
+    from pathlib import Path
+
+    from companion.core.planning.backends import bnb
+    from companion.instances import problem_from_json
+
+    stored = json.loads((Path(__file__).resolve().parents[1] / "data" / "search_instances.json").read_text())
+    proved = lost_without_gate = 0
+    for x in stored["c9T5w1"]:
+        dq = p3_disjunctive(problem_from_json(x))
+        with monkeypatch.context() as m:
+            m.setattr(bnb, "NEIGHBOURHOODS", False)
+            plain = bnb.branch_and_bound(dq, qp_limit=150)
+        if plain.status != "optimal":
+            continue
+        proved += 1
+        res = bnb.branch_and_bound(dq, qp_limit=150)
+        assert res.status == "optimal" and _rel(res.objective, plain.objective) < 2 * bnb.PROOF_GAP
+        with monkeypatch.context() as m:
+            m.setattr(bnb, "NEIGHBOURHOOD_GAP", 0.0)
+            lost_without_gate += bnb.branch_and_bound(dq, qp_limit=150).status != "optimal"
+    assert proved >= 15
+    assert lost_without_gate >= 1  # the gate is what keeps them

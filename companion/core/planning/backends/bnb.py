@@ -27,6 +27,12 @@ keeps the child's rows, which leaves it optimal. Without an incumbent (no usable
 first dives depth first for one (`DIVE`), each level taking the option the parent's solution
 violates least: under a QP budget the drone then always has a plan to fly.
 
+Under a QP budget on the drones' instances the proof is out of reach (gaps of many decisions' worth after
+a third of the budget), and what the budget can still buy is a better plan: the search then looks
+around its incumbent (`NEIGHBOURHOODS`), one step at a time, every other step's options fixed at the
+incumbent's, a small best-first search each, and goes back to the main search with what is left. That
+changes incumbents only, so the main search's bound, and a proof, are what they were.
+
 The node QP (n variables, a few dozen rows) is solved by DAQP's dual
 active-set method, warm-started from its parent's active set (`dual_start`:
 a child's rows extend its parent's); its Hessian may be only PSD (P3 with
@@ -70,6 +76,15 @@ DIVE_QPS = 40
 DEEPEST = True
 #: after the probe, bound nodes with every option's own QP value too (`_Threshold`)
 THRESHOLD = True
+#: under a QP budget, once the search has spent NEIGHBOURHOOD_AT of it without a proof and its gap is
+#: above NEIGHBOURHOOD_GAP × the largest option cost (several decisions' worth: the budget will not close
+#: it), search the incumbent's neighbourhoods (`_search`'s `improve`): one step's disjunctions free, the
+#: others fixed at the incumbent's options, at most NEIGHBOURHOOD_QPS node QPs each, the steps in turn
+#: until a round of them improves nothing
+NEIGHBOURHOODS = True
+NEIGHBOURHOOD_AT = 0.3
+NEIGHBOURHOOD_QPS = 20
+NEIGHBOURHOOD_GAP = 5.0
 
 
 @dataclass
@@ -108,12 +123,15 @@ class _QP:
         self._parts: dict[tuple[int, int], tuple[range, tuple[int, ...]]] = {}
         self._rows: dict[tuple[int, int], Array] = {}
         at = m0
+        # (disjunction, option, 0) -> the option's own rows alone (a neighbourhood's fixed options, `_search`)
+        self._own: dict[tuple[int, int, int], Array] = {}
         for i, d in enumerate(dq.disjunctions):
             own: dict[int, range] = {}
             for k, o in enumerate(d.options):
                 if o.b.size:
                     blocks.append(o.A); ub.append(o.b)
                     own[k] = range(at, at + o.b.size)
+                    self._own[(i, k, 0)] = np.arange(at, at + o.b.size, dtype=np.intp)
                     at += o.b.size
             order = sorted(range(len(d.options)), key=lambda j: (d.options[j].cost, j))
             single = [k for k in order if d.options[k].b.size == 1] if PARTITION else []
@@ -135,18 +153,21 @@ class _QP:
         self.u_ub, self.u_lb = np.minimum(dq.u_ub, _INF), np.maximum(dq.u_lb, -_INF)
         self.base = np.arange(m0, dtype=np.intp)
 
-    def has_rows(self, key: tuple[int, int]) -> bool:
-        return key in self._parts
+    def has_rows(self, key: tuple[int, ...]) -> bool:
+        return key in self._parts or key in self._own
 
-    def rows_of(self, key: tuple[int, int]) -> Array:
-        """Row indices of option `key` in its child: its own rows, then the earlier one-row options reversed."""
+    def rows_of(self, key: tuple[int, ...]) -> Array:
+        """Row indices of option `key` = (disjunction, option) in its child: its own rows, then the earlier
+        one-row options reversed; of `key` = (disjunction, option, 0): its own rows alone."""
+        if len(key) == 3:
+            return self._own[key]
         idx = self._rows.get(key)
         if idx is None:
             own, before = self._parts[key]
             idx = self._rows[key] = np.array(list(own) + list(before), dtype=np.intp)
         return idx
 
-    def solve(self, keys: tuple[tuple[int, int], ...], dual: Array | None = None) -> tuple[Array, float, Array] | None:
+    def solve(self, keys: tuple[tuple[int, ...], ...], dual: Array | None = None) -> tuple[Array, float, Array] | None:
         """The QP with the rows of the options `keys` added to the base rows: (U, value, multipliers).
 
         `dual`: the multipliers of a QP whose rows are a prefix of these (the parent node's), a warm
@@ -190,6 +211,7 @@ class _Pricer:
 
     def __init__(self, D: tuple[Disjunction, ...], n: int) -> None:
         rows, rhs, starts, cost, owner = [], [], [], [], []
+        self.D = D
         empty = np.full(len(D), np.inf)
         at = 0
         for i, d in enumerate(D):
@@ -212,6 +234,24 @@ class _Pricer:
         # the QP with the target in range), then penalties (interference: its 12 face children
         # often leave the bound where it is), earlier steps first.
         self.priority = np.array([_rank(d) * 1e3 + d.step for d in D], dtype=float)
+
+    def choices(self, U: Array) -> list[int]:
+        """Each disjunction's cheapest option that holds at U, its index in `options` (−1: none holds), as
+        `_realised` picks it (among equal costs the first)."""
+        out = []
+        holds = np.maximum.reduceat(self.R @ U - self.rb, self.starts) <= HOLD_TOL if self.starts.size else None
+        j = 0
+        for i, d in enumerate(self.D):
+            best, arg = np.inf, -1
+            for k, o in enumerate(d.options):
+                if o.b.size:
+                    ok = bool(holds[j]); j += 1
+                else:
+                    ok = True
+                if ok and o.cost < best:
+                    best, arg = o.cost, k
+            out.append(arg)
+        return out
 
     def realised(self, U: Array) -> tuple[Array, Array]:
         """(cheapest holding cost of every disjunction, its depth: how far U is from its nearest option, in the
@@ -277,7 +317,7 @@ class _Node:
     bound: float
     key: int  # −sequence: among equal bounds the newest first (depth first)
     fixed: dict[int, int]
-    rows: tuple[tuple[int, int], ...]  # (disjunction, option) keys of the fixed rows
+    rows: tuple[tuple[int, ...], ...]  # (disjunction, option[, 0]) keys of the fixed rows (`_QP.rows_of`)
     base: float  # fixed costs + cheapest costs of the free disjunctions
     U: Array
     qp_value: float
@@ -415,12 +455,68 @@ def _search(
             stack.extend(sorted(branch(node, worst, np.inf), key=violation, reverse=True))
         return None
 
+    def admit(child: _Node) -> bool:
+        """A child's QP solved when it is made and its plan priced as an incumbent; False: pruned."""
+        nonlocal best_val, best_U, cut
+        if not evaluate(child) or child.bound >= cut:
+            return False
+        cval, _ = price(child)
+        if cval < best_val:
+            best_val, best_U = cval, child.U
+            cut = cutoff()
+        return child.bound < cut
+
+    def improve() -> None:
+        """Large-neighbourhood search around the incumbent: for each step in turn, a best-first search
+        over that step's disjunctions alone, every other disjunction fixed at the option the incumbent
+        takes (its cheapest holding one, so the incumbent lies in the neighbourhood's root), pruned at the
+        incumbent's cutoff, at most NEIGHBOURHOOD_QPS node QPs. A better plan becomes the incumbent (so
+        the main search prunes against it too) and the passes go on until a whole round of steps finds none.
+        Only incumbents change: the main queue's bounds stay valid, so a proof is still a proof."""
+        nonlocal best_val, best_U, nodes, seq, cut
+        steps = sorted({d.step for d in D})
+        stale, k = 0, 0
+        while stale < len(steps) and qp.calls < qp_limit:
+            if time_limit is not None and clock() - t0 > time_limit:
+                return
+            tau = steps[k % len(steps)]
+            k += 1
+            fixed = {i: o for i, o in enumerate(pricer.choices(best_U)) if D[i].step != tau}
+            if min(fixed.values(), default=0) < 0:
+                return
+            rows = tuple((i, o, 0) for i, o in fixed.items() if qp.has_rows((i, o, 0)))
+            base = sum(D[i].options[o].cost for i, o in fixed.items()) + \
+                sum(cheapest[i] for i in range(len(D)) if i not in fixed)
+            cap = min(qp.calls + NEIGHBOURHOOD_QPS, qp_limit)
+            before = best_val
+            sol = qp.solve(rows)
+            sub: list[_Node] = []
+            if sol is not None:
+                seq += 1
+                sub.append(_Node(sol[1] + base + extra(sol[1], fixed), -seq, fixed, rows, base, sol[0], sol[1],
+                                 True, sol[2]))
+            while sub and qp.calls < cap:
+                node = heapq.heappop(sub)  # every node in `sub` is evaluated (`admit`)
+                if node.bound >= cut:
+                    continue
+                nodes += 1
+                value, worst = price(node)
+                if value < best_val:
+                    best_val, best_U = value, node.U
+                    cut = cutoff()
+                for child in branch(node, worst, cut) if worst >= 0 else ():
+                    if child.evaluated or (qp.calls < cap and admit(child)):
+                        heapq.heappush(sub, child)
+            stale = 0 if best_val < before else stale + 1
+
     if best_U is None and DIVE:
         cap = DIVE_QPS if qp_limit is None else min(DIVE_QPS, max(qp_limit - qp.calls, 0))
         found = dive(heap[0], cap)
         if found is not None:
             best_val, best_U = found[0], found[1]
             nodes += found[2]
+    improve_at = None if qp_limit is None or not NEIGHBOURHOODS else NEIGHBOURHOOD_AT * qp_limit
+    cost_scale = max([1.0] + [abs(o.cost) for d in D for o in d.options])
 
     timed_out = False
     why = "time limit"
@@ -443,6 +539,12 @@ def _search(
         if node_limit is not None and nodes >= node_limit and (
                 probe_cost is None or qp_limit is None or PROBE_SHARE * (qp_limit - qp.calls) >= probe_cost):
             return BnbResult("node_limit", best_U, best_val, heap[0].bound, nodes, qp.calls, "node limit")
+        if improve_at is not None and qp.calls >= improve_at and best_U is not None:
+            improve_at = None
+            if best_val - heap[0].bound > NEIGHBOURHOOD_GAP * cost_scale:
+                improve()
+            if heap[0].bound >= cut or qp.calls >= qp_limit:
+                continue
         node = heapq.heappop(heap)
         if not node.evaluated:
             if not evaluate(node) or node.bound >= cut:
@@ -457,15 +559,8 @@ def _search(
             cut = cutoff()
         if worst >= 0:
             for child in branch(node, worst, cut):
-                if EAGER and not child.evaluated and (qp_limit is None or qp.calls < qp_limit):
-                    if not evaluate(child) or child.bound >= cut:
-                        continue
-                    cval, _ = price(child)
-                    if cval < best_val:
-                        best_val, best_U = cval, child.U
-                        cut = cutoff()
-                        if child.bound >= cut:
-                            continue
+                if EAGER and not child.evaluated and (qp_limit is None or qp.calls < qp_limit) and not admit(child):
+                    continue
                 heapq.heappush(heap, child)
     if timed_out and best_U is None:
         # Anytime without an incumbent (a hard disjunction unresolved): dive greedily from the best open node.
