@@ -30,8 +30,9 @@ violates least: under a QP budget the drone then always has a plan to fly.
 Under a QP budget on the drones' instances the proof is out of reach (gaps of many decisions' worth after
 a third of the budget), and what the budget can still buy is a better plan: the search then looks
 around its incumbent (`NEIGHBOURHOODS`), one step at a time, every other step's options fixed at the
-incumbent's, a small best-first search each, and goes back to the main search with what is left. That
-changes incumbents only, so the main search's bound, and a proof, are what they were.
+incumbent's, a small best-first search each, and goes back to the main search with what is left (an
+exact search does the same once, after 150 QPs). That changes incumbents only, so the main search's
+bound, and a proof, are what they were.
 
 The node QP (n variables, a few dozen rows) is solved by DAQP's dual
 active-set method, warm-started from its parent's active set (`dual_start`:
@@ -76,13 +77,14 @@ DIVE_QPS = 40
 DEEPEST = True
 #: after the probe, bound nodes with every option's own QP value too (`_Threshold`)
 THRESHOLD = True
-#: under a QP budget, once the search has spent NEIGHBOURHOOD_AT of it without a proof and its gap is
-#: above NEIGHBOURHOOD_GAP × the largest option cost (several decisions' worth: the budget will not close
-#: it), search the incumbent's neighbourhoods (`_search`'s `improve`): one step's disjunctions free, the
-#: others fixed at the incumbent's options, at most NEIGHBOURHOOD_QPS node QPs each, the steps in turn
-#: until a round of them improves nothing
+#: once the search has spent NEIGHBOURHOOD_AT of its QP budget (NEIGHBOURHOOD_UNBUDGETED_AT QPs without
+#: one) without a proof and its gap is above NEIGHBOURHOOD_GAP × the largest option cost (several decisions'
+#: worth: the budget will not close it), search the incumbent's neighbourhoods (`_search`'s `improve`): one
+#: step's disjunctions free, the others fixed at the incumbent's options, at most NEIGHBOURHOOD_QPS node QPs
+#: each, the steps in turn until a round of them improves nothing; then the main search goes on
 NEIGHBOURHOODS = True
 NEIGHBOURHOOD_AT = 0.3
+NEIGHBOURHOOD_UNBUDGETED_AT = 150
 NEIGHBOURHOOD_QPS = 20
 NEIGHBOURHOOD_GAP = 5.0
 
@@ -476,7 +478,8 @@ def _search(
         nonlocal best_val, best_U, nodes, seq, cut
         steps = sorted({d.step for d in D})
         stale, k = 0, 0
-        while stale < len(steps) and qp.calls < qp_limit:
+        limit = np.inf if qp_limit is None else qp_limit
+        while stale < len(steps) and qp.calls < limit:
             if time_limit is not None and clock() - t0 > time_limit:
                 return
             tau = steps[k % len(steps)]
@@ -487,7 +490,7 @@ def _search(
             rows = tuple((i, o, 0) for i, o in fixed.items() if qp.has_rows((i, o, 0)))
             base = sum(D[i].options[o].cost for i, o in fixed.items()) + \
                 sum(cheapest[i] for i in range(len(D)) if i not in fixed)
-            cap = min(qp.calls + NEIGHBOURHOOD_QPS, qp_limit)
+            cap = min(qp.calls + NEIGHBOURHOOD_QPS, limit)
             before = best_val
             sol = qp.solve(rows)
             sub: list[_Node] = []
@@ -515,7 +518,8 @@ def _search(
         if found is not None:
             best_val, best_U = found[0], found[1]
             nodes += found[2]
-    improve_at = None if qp_limit is None or not NEIGHBOURHOODS else NEIGHBOURHOOD_AT * qp_limit
+    improve_at = None if not NEIGHBOURHOODS else \
+        NEIGHBOURHOOD_UNBUDGETED_AT if qp_limit is None else NEIGHBOURHOOD_AT * qp_limit
     cost_scale = max([1.0] + [abs(o.cost) for d in D for o in d.options])
 
     timed_out = False
@@ -543,7 +547,7 @@ def _search(
             improve_at = None
             if best_val - heap[0].bound > NEIGHBOURHOOD_GAP * cost_scale:
                 improve()
-            if heap[0].bound >= cut or qp.calls >= qp_limit:
+            if heap[0].bound >= cut or (qp_limit is not None and qp.calls >= qp_limit):
                 continue
         node = heapq.heappop(heap)
         if not node.evaluated:
