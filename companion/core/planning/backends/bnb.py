@@ -225,6 +225,13 @@ class _Pricer:
                 at += o.b.size
         self.R = np.vstack(rows) if rows else np.zeros((0, n))
         self.rb = np.concatenate(rhs) if rhs else np.zeros(0)
+        # every option, with rows or not: its disjunction, index, cost and row block (−1: none), for `choices`
+        opts = [(i, k, o.cost) for i, d in enumerate(D) for k, o in enumerate(d.options)]
+        self.opt_owner = np.array([i for i, _, _ in opts], dtype=np.intp)
+        self.opt_k = np.array([k for _, k, _ in opts], dtype=np.intp)
+        blocks = iter(range(len(starts)))
+        self.opt_row = np.array([next(blocks) if D[i].options[k].b.size else -1 for i, k, _ in opts], dtype=np.intp)
+        self.opt_order = np.lexsort((self.opt_k, np.array([c for _, _, c in opts]), self.opt_owner))
         self.starts = np.array(starts, dtype=np.intp)
         self.cost = np.array(cost)
         self.owner = np.array(owner, dtype=np.intp)
@@ -237,22 +244,19 @@ class _Pricer:
         # often leave the bound where it is), earlier steps first.
         self.priority = np.array([_rank(d) * 1e3 + d.step for d in D], dtype=float)
 
-    def choices(self, U: Array) -> list[int]:
+    def choices(self, U: Array) -> Array:
         """Each disjunction's cheapest option that holds at U, its index in `options` (−1: none holds), as
         `_realised` picks it (among equal costs the first)."""
-        out = []
-        holds = np.maximum.reduceat(self.R @ U - self.rb, self.starts) <= HOLD_TOL if self.starts.size else None
-        j = 0
-        for i, d in enumerate(self.D):
-            best, arg = np.inf, -1
-            for k, o in enumerate(d.options):
-                if o.b.size:
-                    ok = bool(holds[j]); j += 1
-                else:
-                    ok = True
-                if ok and o.cost < best:
-                    best, arg = o.cost, k
-            out.append(arg)
+        hold = np.ones(self.opt_row.size, dtype=bool)
+        if self.starts.size:
+            worst_row = np.maximum.reduceat(self.R @ U - self.rb, self.starts)
+            with_rows = self.opt_row >= 0
+            hold[with_rows] = worst_row[self.opt_row[with_rows]] <= HOLD_TOL
+        at = np.flatnonzero(hold[self.opt_order])  # options in (owner, cost, index) order: the first per owner
+        owners = self.opt_owner[self.opt_order[at]]
+        out = np.full(len(self.D), -1, dtype=np.intp)
+        first = np.unique(owners, return_index=True)
+        out[first[0]] = self.opt_k[self.opt_order[at[first[1]]]]
         return out
 
     def realised(self, U: Array) -> tuple[Array, Array]:
@@ -457,6 +461,16 @@ def _search(
             stack.extend(sorted(branch(node, worst, np.inf), key=violation, reverse=True))
         return None
 
+    def visit(node: _Node) -> int:
+        """A node popped: counted, its plan priced and taken as the incumbent if better; the disjunction to branch on."""
+        nonlocal best_val, best_U, nodes, cut
+        nodes += 1
+        value, worst = price(node)
+        if value < best_val:
+            best_val, best_U = value, node.U
+            cut = cutoff()
+        return worst
+
     def admit(child: _Node) -> bool:
         """A child's QP solved when it is made and its plan priced as an incumbent; False: pruned."""
         nonlocal best_val, best_U, cut
@@ -475,7 +489,7 @@ def _search(
         incumbent's cutoff, at most NEIGHBOURHOOD_QPS node QPs. A better plan becomes the incumbent (so
         the main search prunes against it too) and the passes go on until a whole round of steps finds none.
         Only incumbents change: the main queue's bounds stay valid, so a proof is still a proof."""
-        nonlocal best_val, best_U, nodes, seq, cut
+        nonlocal seq
         steps = sorted({d.step for d in D})
         stale, k = 0, 0
         limit = np.inf if qp_limit is None else qp_limit
@@ -484,7 +498,7 @@ def _search(
                 return
             tau = steps[k % len(steps)]
             k += 1
-            fixed = {i: o for i, o in enumerate(pricer.choices(best_U)) if D[i].step != tau}
+            fixed = {i: int(o) for i, o in enumerate(pricer.choices(best_U)) if D[i].step != tau}
             if min(fixed.values(), default=0) < 0:
                 return
             rows = tuple((i, o, 0) for i, o in fixed.items() if qp.has_rows((i, o, 0)))
@@ -502,11 +516,7 @@ def _search(
                 node = heapq.heappop(sub)  # every node in `sub` is evaluated (`admit`)
                 if node.bound >= cut:
                     continue
-                nodes += 1
-                value, worst = price(node)
-                if value < best_val:
-                    best_val, best_U = value, node.U
-                    cut = cutoff()
+                worst = visit(node)
                 for child in branch(node, worst, cut) if worst >= 0 else ():
                     if child.evaluated or (qp.calls < cap and admit(child)):
                         heapq.heappush(sub, child)
@@ -556,11 +566,7 @@ def _search(
             if heap and node.bound > heap[0].bound:
                 heapq.heappush(heap, node)
                 continue
-        nodes += 1
-        value, worst = price(node)
-        if value < best_val:
-            best_val, best_U = value, node.U
-            cut = cutoff()
+        worst = visit(node)
         if worst >= 0:
             for child in branch(node, worst, cut):
                 if EAGER and not child.evaluated and (qp_limit is None or qp.calls < qp_limit) and not admit(child):
