@@ -160,7 +160,7 @@ class PlannerIn(Strict):
     # Deterministic (a time limit is not: lock-step replays need the same plans under any load) and the
     # same in the companion and the in-process experiment. 0: no budget (exact, to time_limit_s).
     qp_limit: Annotated[int, Field(ge=0, le=10_000_000)] = D.QP_LIMIT
-    #: ε of P3's tie-break ε‖U‖² (per N², e.g. 1e-6): one plan from every solver among tied optima; 0: the paper's P3
+    #: ε of P3's tie-break ε‖U‖² (per N²): one plan from every solver among tied optima; 0: the paper's P3, with its ties
     tie_break: Annotated[float, Field(ge=0, le=1e-3, allow_inf_nan=False)] = D.TIE_BREAK
     #: hard minimum distance (m) from every peer's plan at every step (docs/planner.md); 0: off
     min_separation_m: NonNeg = D.MIN_SEPARATION_M

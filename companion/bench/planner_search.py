@@ -65,7 +65,8 @@ def group_instances(name: str) -> list[P3Problem]:
         goal = np.asarray(sc.target_prediction[-1], float) if to_prediction else sc.goal
         plans = {k + 1: constant_velocity_plan(s, T) for k, s in enumerate(sc.agent_states)}
         for k in range(n):
-            p = replace(sc.p3(k, {i: q for i, q in plans.items() if i != k + 1}), goal=goal)
+            # the paper's objective (tie_break 0): the set's node counts are those of the untied P3
+            p = replace(sc.p3(k, {i: q for i, q in plans.items() if i != k + 1}), goal=goal, tie_break=0.0)
             r = solve_p3(p, qp_limit=DRAW_QP_LIMIT)
             if r.usable and r.positions is not None:
                 plans[k + 1] = r.positions

@@ -16,12 +16,11 @@ whose polytope is out of reach of the agent at that step are fixed (see
 
 Ties: P3 has many exactly tied optima (the same detections, interference and terminal point reached by
 different paths), and solvers break them differently. `P3Problem.tie_break` = ε > 0 (`TIE_BREAK` =
-1e-6 per N² is the tested value; `[planner] tie_break`) adds ε‖U‖² on the controls to every form:
+1e-6 per N², the default; `[planner] tie_break`) adds ε‖U‖² on the controls to every form:
 strictly convex, so for a given choice of options the plan is unique, and among tied choices the least
 control effort wins — the same plan from `bnb`, SCIP and Gurobi. It is part of the reported objective;
 it moves the P3 optimum by at most ε · 3T · u_max² (0.019 at T = 10, u_max = 25 N). SCIP proves it with
-one epigraph per squared variable (`backends.scip`). Off (0, the paper's objective) by default: under
-the default QP budget the 9-agent bench team flies with more interference with it (docs/planner.md "Ties").
+one epigraph per squared variable (`backends.scip`); 0 is the paper's objective, with its tied optima.
 
 Two generic forms of the same problem: the big-M MIQP (`build_p3`, for SCIP and Gurobi)
 and the disjunctive QP in the controls (`p3_disjunctive`, for the structured `bnb`), whose
@@ -59,9 +58,8 @@ if TYPE_CHECKING:  # the MIQP form (SCIP, Gurobi) is built on demand: `trackjam 
 
 Array = NDArray[np.float64]
 
-#: ε of the tie-break ε‖U‖² (see the module docstring): the value it is tested with (`P3Problem.tie_break`'s default
-#: is `defaults.TIE_BREAK`, `[planner] tie_break`)
-TIE_BREAK = 1e-6
+#: ε of the tie-break ε‖U‖² (see the module docstring): `P3Problem.tie_break`'s default, `[planner] tie_break`
+TIE_BREAK = D.TIE_BREAK
 
 
 @dataclass(frozen=True)
