@@ -520,7 +520,8 @@ def _search(
                 for child in branch(node, worst, cut) if worst >= 0 else ():
                     if child.evaluated or (qp.calls < cap and admit(child)):
                         heapq.heappush(sub, child)
-            stale = 0 if best_val < before else stale + 1
+            # a round ends the passes unless it gained more than the proof's gap: a finite number of rounds
+            stale = 0 if best_val < before - abs_tol * max(1.0, abs(before)) else stale + 1
 
     if best_U is None and DIVE:
         cap = DIVE_QPS if qp_limit is None else min(DIVE_QPS, max(qp_limit - qp.calls, 0))
