@@ -43,7 +43,7 @@ MIP_GAP = 1e-4
 #: ε of P3's tie-break ε‖U‖² (per N²; `p3.TIE_BREAK`): among tied optima the least control effort, so bnb, SCIP and
 #: Gurobi return the same plan (docs/planner.md "Ties"); it moves the optimum by at most ε · 3T · u_max² (0.019 at
 #: T = 10). With the budget's neighbourhood search the 9-agent bench team flies as well with it as without (six
-#: seeds: 6.95 / 6.95 detections, 17.99 / 18.08 interference per step). 0: the paper's objective, with its ties
+#: seeds: 7.06 / 6.95 detections, 18.35 / 18.79 interference per step). 0: the paper's objective, with its ties
 TIE_BREAK = 1e-6
 #: re-seed the filter from a return far from every particle (docs/tracking.md); Fig. 4 unchanged over 10 seeds
 RESEED = True
