@@ -40,7 +40,7 @@ MIN_SEPARATION_M = 5.0
 VEHICLE_RADIUS_M = 0.5
 OBSTACLE_MARGIN_M = 1.0
 MIP_GAP = 1e-4
-#: ε of P3's tie-break ε‖U‖² (per N²; `p3.TIE_BREAK`): among tied optima the least control effort, so bnb, SCIP and
+#: ε of P3's tie-break ε‖U‖² (per N², `P3Problem.tie_break`'s default): among tied optima the least control effort, so bnb, SCIP and
 #: Gurobi return the same plan (docs/planner.md "Ties"); it moves the optimum by at most ε · 3T · u_max² (0.019 at
 #: T = 10). With the budget's neighbourhood search the 9-agent bench team flies as well with it as without (six
 #: seeds: 7.06 / 6.95 detections, 18.35 / 18.79 interference per step). 0: the paper's objective, with its ties

@@ -1,4 +1,4 @@
-"""The tie-break ε‖U‖² (`p3.TIE_BREAK`): every backend flies the same plan on a tied instance."""
+"""The tie-break ε‖U‖² (`defaults.TIE_BREAK`): every backend flies the same plan on a tied instance."""
 import dataclasses
 import json
 from pathlib import Path
@@ -6,7 +6,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from companion.core.planning.p3 import TIE_BREAK, solve_p3
+from companion.core.planning.p3 import solve_p3
+from companion.defaults import TIE_BREAK
 from companion.instances import P3InstanceIn
 
 EXAMPLE = Path(__file__).resolve().parents[2] / "config" / "examples" / "p3_three_agents.json"

@@ -15,8 +15,8 @@ whose polytope is out of reach of the agent at that step are fixed (see
 `disjunctions`). Neither changes the optimum.
 
 Ties: P3 has many exactly tied optima (the same detections, interference and terminal point reached by
-different paths), and solvers break them differently. `P3Problem.tie_break` = ε > 0 (`TIE_BREAK` =
-1e-6 per N², the default; `[planner] tie_break`) adds ε‖U‖² on the controls to every form:
+different paths), and solvers break them differently. `P3Problem.tie_break` = ε > 0 (`defaults.TIE_BREAK`
+= 1e-6 per N², the default; `[planner] tie_break`) adds ε‖U‖² on the controls to every form:
 strictly convex, so for a given choice of options the plan is unique, and among tied choices the least
 control effort wins — the same plan from `bnb`, SCIP and Gurobi. It is part of the reported objective;
 it moves the P3 optimum by at most ε · 3T · u_max² (0.019 at T = 10, u_max = 25 N). SCIP proves it with
@@ -57,10 +57,6 @@ if TYPE_CHECKING:  # the MIQP form (SCIP, Gurobi) is built on demand: `trackjam 
     from companion.core.planning.trajectory import TrajectoryVars
 
 Array = NDArray[np.float64]
-
-#: ε of the tie-break ε‖U‖² (see the module docstring): `P3Problem.tie_break`'s default, `[planner] tie_break`
-TIE_BREAK = D.TIE_BREAK
-
 
 @dataclass(frozen=True)
 class Weights:

@@ -531,7 +531,6 @@ def _search(
             nodes += found[2]
     improve_at = None if not NEIGHBOURHOODS else \
         NEIGHBOURHOOD_UNBUDGETED_AT if qp_limit is None else NEIGHBOURHOOD_AT * qp_limit
-    cost_scale = max([1.0] + [abs(o.cost) for d in D for o in d.options])
 
     timed_out = False
     why = "time limit"
@@ -556,6 +555,7 @@ def _search(
             return BnbResult("node_limit", best_U, best_val, heap[0].bound, nodes, qp.calls, "node limit")
         if improve_at is not None and qp.calls >= improve_at and best_U is not None:
             improve_at = None
+            cost_scale = max([1.0] + [abs(o.cost) for d in D for o in d.options])
             if best_val - heap[0].bound > NEIGHBOURHOOD_GAP * cost_scale:
                 improve()
             if heap[0].bound >= cut or (qp_limit is not None and qp.calls >= qp_limit):
@@ -592,7 +592,7 @@ def _search(
         status = "time_limit" if heap else "infeasible"
         return BnbResult(status, None, None, heap[0].bound if heap else None, nodes, qp.calls,
                          "no incumbent" if heap else "every branch infeasible")
-    choices = {i: _realised(d, best_U)[1] for i, d in enumerate(D)}
+    choices = dict(enumerate(pricer.choices(best_U).tolist()))
     if heap:
         return BnbResult("time_limit", best_U, best_val, min(heap[0].bound, best_val), nodes, qp.calls,
                          f"{why} after {nodes} nodes", choices)
